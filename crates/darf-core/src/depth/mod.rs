@@ -1,0 +1,227 @@
+//! Monocular depth estimation behind one trait.
+//!
+//! Every estimator returns a [`DepthMap`] at frame resolution (depth pixel `(x, y)` is frame
+//! pixel `(x, y)`) and says what its values mean ([`DepthKind`]).
+
+mod midas;
+mod rtmonodepth;
+
+use std::path::Path;
+use std::str::FromStr;
+
+use image::RgbImage;
+use serde::{Deserialize, Serialize};
+
+pub use midas::MidasDepth;
+pub use rtmonodepth::RtMonoDepth;
+
+use crate::error::{Error, Result};
+use crate::runtime::{run_image_model, ModelInfo, RuntimeConfig, TensorInfo};
+
+/// What the values of a depth map mean.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum DepthKind {
+    /// Larger is nearer; right only up to an unknown scale and shift per frame (MiDaS, DPT).
+    RelativeInverse,
+    /// Metres along the optical axis.
+    Metric,
+}
+
+/// A depth map at frame resolution, row-major.
+#[derive(Debug, Clone)]
+pub struct DepthMap {
+    pub width: u32,
+    pub height: u32,
+    pub data: Vec<f32>,
+    pub kind: DepthKind,
+}
+
+impl DepthMap {
+    /// The map normalised per frame to `[0, 1]` with 1 = nearest (SPEC §2.2).
+    ///
+    /// Metric depth is inverted first, so both kinds normalise the same quantity.
+    pub fn nearness(&self) -> Vec<f32> {
+        let inverse: Vec<f32> = match self.kind {
+            DepthKind::RelativeInverse => self.data.clone(),
+            DepthKind::Metric => self.data.iter().map(|&z| 1.0 / z.max(1e-3)).collect(),
+        };
+        normalize_unit(inverse)
+    }
+
+    /// The value at frame pixel `(x, y)`.
+    pub fn at(&self, x: u32, y: u32) -> f32 {
+        self.data[(y * self.width + x) as usize]
+    }
+}
+
+/// Min-max normalisation to `[0, 1]`; a constant map becomes all zeros.
+pub fn normalize_unit(mut values: Vec<f32>) -> Vec<f32> {
+    let (lo, hi) = values
+        .iter()
+        .filter(|v| v.is_finite())
+        .fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), &v| (lo.min(v), hi.max(v)));
+    let range = hi - lo;
+    if !range.is_finite() || range <= 0.0 {
+        values.fill(0.0);
+        return values;
+    }
+    for v in &mut values {
+        *v = if v.is_finite() { (*v - lo) / range } else { 0.0 };
+    }
+    values
+}
+
+/// A depth network.
+///
+/// Implement this to plug in a new depth model: estimate one frame, say what the values mean.
+pub trait DepthEstimator: Send {
+    /// Short name for logs and output, e.g. `rtmonodepth`.
+    fn name(&self) -> &str;
+    /// What the returned maps mean.
+    fn kind(&self) -> DepthKind;
+    /// Depth of one RGB frame, at the frame's resolution.
+    fn estimate(&mut self, frame: &RgbImage) -> Result<DepthMap>;
+}
+
+/// The depth networks darf knows how to feed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum DepthPreset {
+    /// MiDaS v2.1 small: 256×256, ImageNet mean/std, relative inverse depth.
+    MidasSmall,
+    /// DPT-Hybrid: 384×384, mean/std 0.5, relative inverse depth (the thesis's choice).
+    DptHybrid,
+    /// DPT-Large: 384×384, mean/std 0.5, relative inverse depth.
+    DptLarge,
+    /// RT-MonoDepth-S trained on KITTI: 640×192, metric depth.
+    Rtmonodepth,
+}
+
+impl DepthPreset {
+    pub const ALL: [DepthPreset; 4] =
+        [DepthPreset::MidasSmall, DepthPreset::DptHybrid, DepthPreset::DptLarge, DepthPreset::Rtmonodepth];
+
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            DepthPreset::MidasSmall => "midas-small",
+            DepthPreset::DptHybrid => "dpt-hybrid",
+            DepthPreset::DptLarge => "dpt-large",
+            DepthPreset::Rtmonodepth => "rtmonodepth",
+        }
+    }
+
+    /// The file this preset's model is looked for under in the models directory.
+    pub fn default_file(&self) -> &'static str {
+        match self {
+            DepthPreset::MidasSmall => "midas_v21_small_256.onnx",
+            DepthPreset::DptHybrid => "dpt_hybrid_384.onnx",
+            DepthPreset::DptLarge => "dpt_large_384.onnx",
+            DepthPreset::Rtmonodepth => "rtmonodepth_s_640x192.onnx",
+        }
+    }
+
+    /// Loads the model at `path` with this preset's contract.
+    pub fn load(&self, path: &Path, runtime: &RuntimeConfig) -> Result<Box<dyn DepthEstimator>> {
+        Ok(match self {
+            DepthPreset::Rtmonodepth => Box::new(RtMonoDepth::load(path, runtime)?),
+            _ => Box::new(MidasDepth::load(path, *self, runtime)?),
+        })
+    }
+}
+
+impl std::fmt::Display for DepthPreset {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+impl FromStr for DepthPreset {
+    type Err = Error;
+    fn from_str(s: &str) -> Result<Self> {
+        DepthPreset::ALL.into_iter().find(|p| p.as_str() == s).ok_or_else(|| {
+            let names: Vec<_> = DepthPreset::ALL.iter().map(|p| p.as_str()).collect();
+            Error::Config(format!("unknown depth preset `{s}` (known: {})", names.join(", ")))
+        })
+    }
+}
+
+/// The single image input and single depth output of a depth network, checked against
+/// what a preset expects: input `[1, 3, H, W]`, output `[1, H', W']` or `[1, 1, H', W']`.
+pub(crate) struct DepthIo {
+    pub input: String,
+    pub output: String,
+    /// Input size `(w, h)`: the model's where fixed, else the preset's.
+    pub input_size: (u32, u32),
+}
+
+impl DepthIo {
+    pub fn check(info: &ModelInfo, preset: &str, expected: (u32, u32)) -> Result<Self> {
+        let (ew, eh) = expected;
+        let want_in = format!("[1, 3, {eh}, {ew}]");
+        let want_out = format!("[1, {eh}, {ew}] or [1, 1, {eh}, {ew}]");
+        let refuse = |detail: String| Error::Contract { path: info.path.clone(), preset: preset.to_owned(), detail };
+        let shapes = |t: &[TensorInfo]| t.iter().map(|t| format!("{} {}", t.name, t.shape_string())).collect::<Vec<_>>().join(", ");
+        let (input, output) = match (info.inputs.as_slice(), info.outputs.as_slice()) {
+            ([i], [o, ..]) => (i, o),
+            _ => {
+                return Err(refuse(format!(
+                    "expected one input {want_in} and a depth output {want_out}, the model has inputs ({}) and outputs ({})",
+                    shapes(&info.inputs),
+                    shapes(&info.outputs)
+                )))
+            }
+        };
+        let dims = &input.shape;
+        let ok_in = dims.len() == 4 && matches!(dims[0], None | Some(1)) && dims[1] == Some(3);
+        if !ok_in {
+            return Err(refuse(format!("input `{}` is {}, expected {want_in}", input.name, input.shape_string())));
+        }
+        let size = (
+            dims[3].map_or(ew, |v| v as u32),
+            dims[2].map_or(eh, |v| v as u32),
+        );
+        let out = &output.shape;
+        let spatial = match out.len() {
+            3 if matches!(out[0], None | Some(1)) => Some((out[2], out[1])),
+            4 if matches!(out[0], None | Some(1)) && matches!(out[1], None | Some(1)) => Some((out[3], out[2])),
+            _ => None,
+        };
+        let matches_input = |d: Option<i64>, want: u32| d.is_none_or(|v| v == want as i64);
+        match spatial {
+            Some((w, h)) if matches_input(w, size.0) && matches_input(h, size.1) => {}
+            _ => {
+                return Err(refuse(format!(
+                    "output `{}` is {}, expected {} for input {}",
+                    output.name,
+                    output.shape_string(),
+                    format_args!("[1, {h}, {w}] or [1, 1, {h}, {w}]", h = size.1, w = size.0),
+                    input.shape_string()
+                )))
+            }
+        }
+        Ok(DepthIo { input: input.name.clone(), output: output.name.clone(), input_size: size })
+    }
+}
+
+/// Runs a depth session on a prepared `[1, 3, h, w]` tensor; returns the output plane and its width.
+pub(crate) fn run_depth(
+    session: &mut ort::session::Session,
+    io: &DepthIo,
+    model: &str,
+    tensor: &[f32],
+) -> Result<(Vec<f32>, usize)> {
+    let (w, h) = io.input_size;
+    let (shape, data) =
+        run_image_model(session, model, &io.input, [1, 3, h as usize, w as usize], tensor, &io.output)?;
+    let out_w = shape.last().copied().unwrap_or(0).max(0) as usize;
+    if out_w == 0 || data.len() % out_w != 0 {
+        return Err(Error::inference(model, format!("unexpected output shape {shape:?}")));
+    }
+    Ok((data, out_w))
+}
+
+/// Loads a depth model from `path`, with the preset chosen in config.
+pub fn load(preset: DepthPreset, path: &Path, runtime: &RuntimeConfig) -> Result<Box<dyn DepthEstimator>> {
+    preset.load(path, runtime)
+}

@@ -1,0 +1,48 @@
+//! The library's one error type.
+
+use std::path::PathBuf;
+
+/// Everything that can go wrong in darf-core, each variant naming what was wrong.
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    /// ONNX Runtime's shared library could not be found or loaded, or has the wrong version.
+    #[error("ONNX Runtime: {detail}; run `./scripts/setup.sh` to fetch ONNX Runtime {version}, or point ORT_DYLIB_PATH at libonnxruntime.so {version}")]
+    Runtime { detail: String, version: &'static str },
+
+    /// A model file is missing or cannot be opened.
+    #[error("model {path}: {detail}")]
+    Model { path: PathBuf, detail: String },
+
+    /// A model loaded but its inputs or outputs are not what its preset expects.
+    #[error("model {path} does not match the {preset} contract: {detail}")]
+    Contract { path: PathBuf, preset: String, detail: String },
+
+    /// ONNX Runtime failed while running a model.
+    #[error("inference with {model}: {detail}")]
+    Inference { model: String, detail: String },
+
+    /// An input image could not be read or is unusable.
+    #[error("image {source_name}: {detail}")]
+    Image { source_name: String, detail: String },
+
+    /// The configuration is invalid.
+    #[error("configuration: {0}")]
+    Config(String),
+
+    /// A file could not be read or written.
+    #[error("{path}: {source}")]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+}
+
+/// Result alias for darf-core.
+pub type Result<T, E = Error> = std::result::Result<T, E>;
+
+impl Error {
+    pub(crate) fn inference(model: &str, err: impl std::fmt::Display) -> Self {
+        Error::Inference { model: model.to_owned(), detail: err.to_string() }
+    }
+}

@@ -1,0 +1,170 @@
+//! ONNX Runtime, loaded at run time from the library `scripts/setup.sh` fetches.
+//!
+//! `ort` is built with `load-dynamic`, so nothing links against ONNX Runtime at build time;
+//! the shared library is found here once per process and every session shares it.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
+
+use ort::environment::Environment;
+use ort::session::builder::GraphOptimizationLevel;
+use ort::session::Session;
+use serde::{Deserialize, Serialize};
+
+use crate::error::{Error, Result};
+
+/// The ONNX Runtime release whose API level `ort` is built against.
+pub const ORT_VERSION: &str = "1.31.1";
+
+/// Where the setup script puts the library, relative to the project root.
+const LOCAL_LIB_DIR: &str = ".darf/onnxruntime";
+
+/// Per-session ONNX Runtime options.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct RuntimeConfig {
+    /// Threads ONNX Runtime uses inside one operator; 0 lets it pick (one per core).
+    pub intra_threads: usize,
+}
+
+impl Default for RuntimeConfig {
+    fn default() -> Self {
+        RuntimeConfig { intra_threads: 0 }
+    }
+}
+
+static ENVIRONMENT: OnceLock<std::result::Result<Environment, String>> = OnceLock::new();
+
+/// Finds the ONNX Runtime library: `ORT_DYLIB_PATH`, else `.darf/onnxruntime/` in the
+/// working directory or any parent of it or of the running executable.
+pub fn find_library() -> Option<PathBuf> {
+    if let Some(path) = std::env::var_os("ORT_DYLIB_PATH") {
+        return Some(PathBuf::from(path));
+    }
+    let name = "libonnxruntime.so";
+    let mut starts = Vec::new();
+    if let Ok(cwd) = std::env::current_dir() {
+        starts.push(cwd);
+    }
+    if let Ok(exe) = std::env::current_exe() {
+        if let Some(dir) = exe.parent() {
+            starts.push(dir.to_path_buf());
+        }
+    }
+    starts
+        .iter()
+        .flat_map(|start| start.ancestors())
+        .map(|dir| dir.join(LOCAL_LIB_DIR).join(name))
+        .find(|candidate| candidate.exists())
+}
+
+/// The process-wide ONNX Runtime environment, loading the library on first use.
+pub fn environment() -> Result<&'static Environment> {
+    let env = ENVIRONMENT.get_or_init(|| {
+        let path = find_library().ok_or_else(|| {
+            format!("libonnxruntime.so not found (looked at ORT_DYLIB_PATH and {LOCAL_LIB_DIR}/ in this directory and its parents)")
+        })?;
+        let builder = ort::init_from(&path).map_err(|e| e.to_string())?;
+        builder.with_name("darf").build().map_err(|e| format!("{}: {e}", path.display()))
+    });
+    env.as_ref().map_err(|detail| Error::Runtime { detail: detail.clone(), version: ORT_VERSION })
+}
+
+/// Opens a model file as an ONNX Runtime session.
+pub fn load_session(path: &Path, config: &RuntimeConfig) -> Result<Session> {
+    if !path.is_file() {
+        return Err(Error::Model { path: path.to_owned(), detail: "file not found".into() });
+    }
+    let env = environment()?;
+    let model_err = |e: &dyn std::fmt::Display| Error::Model { path: path.to_owned(), detail: e.to_string() };
+    let mut builder = Session::builder(env)
+        .map_err(|e| model_err(&e))?
+        .with_optimization_level(GraphOptimizationLevel::All)
+        .map_err(|e| model_err(&e))?;
+    if config.intra_threads > 0 {
+        builder = builder.with_intra_threads(config.intra_threads).map_err(|e| model_err(&e))?;
+    }
+    builder.commit_from_file(path).map_err(|e| model_err(&e))
+}
+
+/// A tensor's name and shape as the model declares it; dynamic dimensions are `None`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TensorInfo {
+    pub name: String,
+    pub shape: Vec<Option<i64>>,
+}
+
+impl TensorInfo {
+    /// The shape written like `[1, 3, ?, ?]`.
+    pub fn shape_string(&self) -> String {
+        let dims: Vec<String> =
+            self.shape.iter().map(|d| d.map_or_else(|| "?".to_owned(), |v| v.to_string())).collect();
+        format!("[{}]", dims.join(", "))
+    }
+}
+
+/// What a loaded model declares about itself.
+#[derive(Debug, Clone)]
+pub struct ModelInfo {
+    pub path: PathBuf,
+    pub inputs: Vec<TensorInfo>,
+    pub outputs: Vec<TensorInfo>,
+    pub metadata: HashMap<String, String>,
+}
+
+impl ModelInfo {
+    /// Reads the inputs, outputs and custom metadata of a session.
+    pub fn of(session: &Session, path: &Path) -> Self {
+        let info = |outlets: &[ort::value::Outlet]| {
+            outlets
+                .iter()
+                .map(|o| TensorInfo {
+                    name: o.name().to_owned(),
+                    shape: o
+                        .dtype()
+                        .tensor_shape()
+                        .map(|s| s.iter().map(|&d| (d > 0).then_some(d)).collect())
+                        .unwrap_or_default(),
+                })
+                .collect::<Vec<_>>()
+        };
+        let mut metadata = HashMap::new();
+        if let Ok(meta) = session.metadata() {
+            for key in meta.custom_keys().unwrap_or_default() {
+                if let Some(value) = meta.custom(&key) {
+                    metadata.insert(key, value);
+                }
+            }
+        }
+        ModelInfo {
+            path: path.to_owned(),
+            inputs: info(session.inputs()),
+            outputs: info(session.outputs()),
+            metadata,
+        }
+    }
+
+    /// Model name for messages: the file name.
+    pub fn display_name(&self) -> String {
+        self.path.file_name().map_or_else(|| self.path.display().to_string(), |n| n.to_string_lossy().into_owned())
+    }
+}
+
+/// Runs a single-input model on an `NCHW` f32 tensor and copies out one f32 output with its shape.
+pub(crate) fn run_image_model(
+    session: &mut Session,
+    model: &str,
+    input: &str,
+    shape: [usize; 4],
+    data: &[f32],
+    output: &str,
+) -> Result<(Vec<i64>, Vec<f32>)> {
+    let value = ort::value::TensorRef::from_array_view((shape, data)).map_err(|e| Error::inference(model, e))?;
+    let outputs = session.run(ort::inputs![input => value]).map_err(|e| Error::inference(model, e))?;
+    let value = outputs
+        .get(output)
+        .ok_or_else(|| Error::inference(model, format!("the model produced no output named `{output}`")))?;
+    let (out_shape, out) = value.try_extract_tensor::<f32>().map_err(|e| Error::inference(model, e))?;
+    Ok((out_shape.to_vec(), out.to_vec()))
+}
