@@ -4,30 +4,41 @@
 //!
 //! Per frame: a depth network estimates depth ([`depth`]), the Depth-Aware ROI Filter keeps the
 //! near region ([`darf`]), the detector runs only on that region ([`roi`]), and each object gets
-//! a distance in metres ([`ranging`]). [`Pipeline`] runs the whole method.
+//! a distance in metres ([`ranging`]). [`Pipeline`] runs the whole method; each stage sits behind
+//! a small trait ([`depth::DepthEstimator`], [`detect::Detector`]) so another network is one file.
 //!
 //! ```no_run
 //! use darf_core::{Config, Pipeline};
 //!
-//! # fn main() -> darf_core::Result<()> {
+//! # fn main() -> Result<(), Box<dyn std::error::Error>> {
 //! let config = Config::default().with_models_dir("../shared/models");
 //! let mut pipeline = Pipeline::new(&config)?;
-//! let frame = image::open("../shared/data/kitti/image_2/000003.png").unwrap().to_rgb8();
+//! let frame = image::open("../shared/data/kitti/image_2/000003.png")?.to_rgb8();
 //! let result = pipeline.process(&frame, 0, "000003.png")?;
 //! for det in &result.detections {
-//!     println!("{} at {:.1} m", det.class, det.distance_m.unwrap_or(f32::NAN));
+//!     println!("{} {:.2} at {:?} m", det.class, det.confidence, det.distance_m);
 //! }
 //! # Ok(())
 //! # }
 //! ```
 
-pub mod error;
-pub mod geometry;
-pub mod preprocess;
-pub mod runtime;
+pub mod annotate;
+pub mod config;
+pub mod darf;
 pub mod depth;
 pub mod detect;
-pub mod darf;
+pub mod error;
+pub mod geometry;
+pub mod input;
+pub mod output;
+pub mod pipeline;
+pub mod preprocess;
+pub mod ranging;
+pub mod roi;
+pub mod runtime;
 
+pub use config::Config;
 pub use error::{Error, Result};
 pub use geometry::BBox;
+pub use output::FrameResult;
+pub use pipeline::{FrameOutput, Pipeline};

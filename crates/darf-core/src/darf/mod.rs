@@ -37,6 +37,8 @@ use crate::preprocess::resample_plane;
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct DarfConfig {
+    /// Run the filter; off, the detector sees the whole frame (the baseline).
+    pub enabled: bool,
     /// Resolution the filter works at, as a fraction of the frame's (1 = full resolution).
     pub work_scale: f32,
     /// Bilateral window radius, in working pixels.
@@ -46,8 +48,10 @@ pub struct DarfConfig {
     /// Range Gaussian sigma, in nearness units: differences well above it are edges and are
     /// not smoothed across, differences well below it are noise and are averaged away.
     pub smooth_sigma_range: f32,
-    /// Depth-edge threshold on the gradient magnitude, in nearness per frame pixel.
+    /// Depth-edge threshold on the relative gradient `|∇n| / (n + edge_floor)`, per frame pixel.
     pub edge_threshold: f32,
+    /// Nearness added to the denominator of the relative gradient.
+    pub edge_floor: f32,
     /// Near pixels for relative depth: nearness `n ≥ near_threshold` (1 = the frame's nearest).
     pub near_threshold: f32,
     /// Near pixels for metric depth: closer than this many metres.
@@ -66,11 +70,13 @@ pub struct DarfConfig {
 impl Default for DarfConfig {
     fn default() -> Self {
         DarfConfig {
+            enabled: true,
             work_scale: 0.5,
             smooth_radius: 2,
             smooth_sigma_space: 1.5,
             smooth_sigma_range: 0.05,
-            edge_threshold: 0.02,
+            edge_threshold: 0.04,
+            edge_floor: 0.05,
             near_threshold: 0.35,
             near_range_m: 30.0,
             min_component_px: 150,
@@ -175,8 +181,8 @@ impl DarfFilter {
         };
 
         let smoothed = smooth::bilateral(&work, ww, cfg.smooth_radius, cfg.smooth_sigma_space, cfg.smooth_sigma_range);
-        // Gradient in nearness per working pixel; the threshold is per frame pixel.
-        let edges = edges::sobel_edges(&smoothed, ww, cfg.edge_threshold * (sx + sy) * 0.5);
+        // Gradient per working pixel; the threshold is per frame pixel.
+        let edges = edges::sobel_edges(&smoothed, ww, cfg.edge_threshold * (sx + sy) * 0.5, cfg.edge_floor);
         let near: Vec<bool> = smoothed.iter().map(|&n| n >= near_min).collect();
 
         let min_px = ((cfg.min_component_px as f32) / (sx * sy)).ceil().max(1.0) as usize;

@@ -1,0 +1,90 @@
+//! Drawing results for people: boxes, labels, the ROI outline, and a colourised depth map.
+
+use image::{Rgb, RgbImage};
+use imageproc::drawing::{draw_filled_rect_mut, draw_hollow_rect_mut};
+use imageproc::rect::Rect;
+
+use crate::depth::DepthMap;
+use crate::geometry::BBox;
+use crate::output::FrameResult;
+
+const ROI_COLOUR: Rgb<u8> = Rgb([0, 255, 255]);
+const TEXT_COLOUR: Rgb<u8> = Rgb([255, 255, 255]);
+/// Label glyphs are the 8×8 font scaled by this.
+const TEXT_SCALE: u32 = 2;
+
+/// The depth map in the turbo colour map, near = red, far = blue.
+pub fn colourise_depth(depth: &DepthMap) -> RgbImage {
+    let nearness = depth.nearness();
+    let lut: Vec<[u8; 3]> = (0..256).map(|i| colorous::TURBO.eval_rational(i, 256).as_array()).collect();
+    let mut out = RgbImage::new(depth.width, depth.height);
+    for (p, &n) in out.pixels_mut().zip(&nearness) {
+        *p = Rgb(lut[(n.clamp(0.0, 1.0) * 255.0) as usize]);
+    }
+    out
+}
+
+/// A copy of `frame` with the ROI outlined and every detection boxed and labelled with
+/// class, confidence and distance.
+pub fn annotate(frame: &RgbImage, result: &FrameResult) -> RgbImage {
+    let mut out = frame.clone();
+    draw_roi(&mut out, &result.roi.boxes);
+    for det in &result.detections {
+        let colour = class_colour(det.class_id);
+        draw_box(&mut out, &det.bbox, colour, 2);
+        let distance = det.distance_m.map_or_else(|| "?".to_owned(), |d| format!("{d:.1}m"));
+        let label = format!("{} {:.2} {}", det.class, det.confidence, distance);
+        draw_label(&mut out, det.bbox.x1 as i32, det.bbox.y1 as i32, &label, colour);
+    }
+    out
+}
+
+/// Outlines the ROI boxes.
+pub fn draw_roi(image: &mut RgbImage, boxes: &[BBox]) {
+    for b in boxes {
+        draw_box(image, b, ROI_COLOUR, 1);
+    }
+}
+
+fn draw_box(image: &mut RgbImage, b: &BBox, colour: Rgb<u8>, thickness: i32) {
+    for t in 0..thickness {
+        let w = (b.width() as i32 - 2 * t).max(1) as u32;
+        let h = (b.height() as i32 - 2 * t).max(1) as u32;
+        draw_hollow_rect_mut(image, Rect::at(b.x1 as i32 + t, b.y1 as i32 + t).of_size(w, h), colour);
+    }
+}
+
+/// Text on a filled background just above `(x, y)` (inside the image if there is no room).
+fn draw_label(image: &mut RgbImage, x: i32, y: i32, text: &str, background: Rgb<u8>) {
+    let glyph = 8 * TEXT_SCALE;
+    let (tw, th) = (glyph * text.chars().count() as u32 + 4, glyph + 4);
+    let x = x.clamp(0, (image.width() as i32 - tw as i32).max(0));
+    let y = if y - th as i32 >= 0 { y - th as i32 } else { y.max(0) };
+    draw_filled_rect_mut(image, Rect::at(x, y).of_size(tw, th), background);
+    for (i, ch) in text.chars().enumerate() {
+        let rows = font8x8::legacy::BASIC_LEGACY.get(ch as usize).copied().unwrap_or([0; 8]);
+        let gx = x + 2 + (i as u32 * glyph) as i32;
+        for (r, bits) in rows.iter().enumerate() {
+            for c in 0..8 {
+                if bits & (1 << c) == 0 {
+                    continue;
+                }
+                for dy in 0..TEXT_SCALE {
+                    for dx in 0..TEXT_SCALE {
+                        let px = gx + (c * TEXT_SCALE + dx) as i32;
+                        let py = y + 2 + (r as u32 * TEXT_SCALE + dy) as i32;
+                        if px >= 0 && py >= 0 && (px as u32) < image.width() && (py as u32) < image.height() {
+                            image.put_pixel(px as u32, py as u32, TEXT_COLOUR);
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// A distinct, stable colour per class id.
+fn class_colour(class_id: usize) -> Rgb<u8> {
+    let c = colorous::CATEGORY10[class_id % colorous::CATEGORY10.len()];
+    Rgb([c.r, c.g, c.b])
+}

@@ -1,0 +1,203 @@
+//! The whole configuration, as one TOML document.
+//!
+//! Every section and field has a default, so an empty file is a valid configuration and a
+//! file only needs what it changes:
+//!
+//! ```
+//! let config = darf_core::Config::from_toml_str(r#"
+//!     [detector]
+//!     confidence = 0.4
+//!     [darf]
+//!     near_range_m = 25.0
+//! "#).unwrap();
+//! assert_eq!(config.detector.confidence, 0.4);
+//! assert_eq!(config.darf.min_component_px, 150);
+//! ```
+
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use crate::darf::DarfConfig;
+use crate::depth::DepthPreset;
+use crate::detect::{DetectorFormat, Thresholds};
+use crate::error::{Error, Result};
+use crate::ranging::RangingConfig;
+use crate::runtime::RuntimeConfig;
+
+/// Everything the pipeline needs to know.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Config {
+    /// Directory model file names are resolved against.
+    pub models_dir: PathBuf,
+    pub runtime: RuntimeConfig,
+    pub depth: DepthConfig,
+    pub detector: DetectorConfig,
+    pub darf: DarfConfig,
+    pub ranging: RangingConfig,
+}
+
+impl Default for Config {
+    fn default() -> Self {
+        Config {
+            models_dir: PathBuf::from("models"),
+            runtime: RuntimeConfig::default(),
+            depth: DepthConfig::default(),
+            detector: DetectorConfig::default(),
+            darf: DarfConfig::default(),
+            ranging: RangingConfig::default(),
+        }
+    }
+}
+
+/// Which depth network, and where its file is.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct DepthConfig {
+    pub preset: DepthPreset,
+    /// Model file; empty means the preset's default file name in `models_dir`.
+    pub model: Option<PathBuf>,
+}
+
+impl Default for DepthConfig {
+    fn default() -> Self {
+        DepthConfig { preset: DepthPreset::Rtmonodepth, model: None }
+    }
+}
+
+/// Which detector, where its file is, and how it is run.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct DetectorConfig {
+    pub model: PathBuf,
+    pub format: DetectorFormat,
+    /// The full frame's long side in network pixels; ROI crops run at the same scale.
+    pub imgsz: u32,
+    pub confidence: f32,
+    pub iou: f32,
+    pub max_detections: usize,
+}
+
+impl Default for DetectorConfig {
+    fn default() -> Self {
+        let t = Thresholds::default();
+        DetectorConfig {
+            model: PathBuf::from("yolov8n_dyn_fp32.onnx"),
+            format: DetectorFormat::Auto,
+            imgsz: 640,
+            confidence: t.confidence,
+            iou: t.iou,
+            max_detections: t.max_detections,
+        }
+    }
+}
+
+impl DetectorConfig {
+    pub fn thresholds(&self) -> Thresholds {
+        Thresholds { confidence: self.confidence, iou: self.iou, max_detections: self.max_detections }
+    }
+}
+
+impl Config {
+    /// Parses a TOML document; unknown keys are errors, so typos do not pass silently.
+    pub fn from_toml_str(text: &str) -> Result<Self> {
+        let config: Config = toml::from_str(text).map_err(|e| Error::Config(e.to_string()))?;
+        config.validate()?;
+        Ok(config)
+    }
+
+    /// Reads a TOML file.
+    pub fn from_file(path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path).map_err(|source| Error::Io { path: path.to_owned(), source })?;
+        Config::from_toml_str(&text).map_err(|e| Error::Config(format!("{}: {e}", path.display())))
+    }
+
+    /// The configuration as TOML.
+    pub fn to_toml(&self) -> String {
+        toml::to_string_pretty(self).unwrap_or_else(|e| format!("# cannot serialise configuration: {e}\n"))
+    }
+
+    pub fn with_models_dir(mut self, dir: impl Into<PathBuf>) -> Self {
+        self.models_dir = dir.into();
+        self
+    }
+
+    pub fn with_depth(mut self, preset: DepthPreset, model: Option<PathBuf>) -> Self {
+        self.depth = DepthConfig { preset, model };
+        self
+    }
+
+    pub fn with_detector_model(mut self, model: impl Into<PathBuf>) -> Self {
+        self.detector.model = model.into();
+        self
+    }
+
+    pub fn with_darf(mut self, enabled: bool) -> Self {
+        self.darf.enabled = enabled;
+        self
+    }
+
+    /// The depth model's path: as given if it exists, else under `models_dir`.
+    pub fn depth_model_path(&self) -> PathBuf {
+        let file = self.depth.model.clone().unwrap_or_else(|| PathBuf::from(self.depth.preset.default_file()));
+        self.resolve(&file)
+    }
+
+    pub fn detector_model_path(&self) -> PathBuf {
+        self.resolve(&self.detector.model)
+    }
+
+    fn resolve(&self, file: &Path) -> PathBuf {
+        if file.is_absolute() || file.exists() {
+            file.to_owned()
+        } else {
+            self.models_dir.join(file)
+        }
+    }
+
+    /// Checks values serde cannot: ranges and sizes.
+    pub fn validate(&self) -> Result<()> {
+        let d = &self.detector;
+        let err = |m: String| Err(Error::Config(m));
+        if !(0.0..=1.0).contains(&d.confidence) {
+            return err(format!("detector.confidence must be in [0, 1], got {}", d.confidence));
+        }
+        if !(0.0..=1.0).contains(&d.iou) {
+            return err(format!("detector.iou must be in [0, 1], got {}", d.iou));
+        }
+        if d.imgsz < 32 {
+            return err(format!("detector.imgsz must be at least 32, got {}", d.imgsz));
+        }
+        let f = &self.darf;
+        if !(f.work_scale > 0.0 && f.work_scale <= 1.0) {
+            return err(format!("darf.work_scale must be in (0, 1], got {}", f.work_scale));
+        }
+        if f.smooth_sigma_space <= 0.0 || f.smooth_sigma_range <= 0.0 {
+            return err("darf.smooth_sigma_space and darf.smooth_sigma_range must be positive".into());
+        }
+        if f.near_range_m <= 0.0 {
+            return err(format!("darf.near_range_m must be positive, got {}", f.near_range_m));
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn round_trips_through_toml() {
+        let config = Config::default();
+        assert_eq!(Config::from_toml_str(&config.to_toml()).unwrap(), config);
+    }
+
+    #[test]
+    fn unknown_keys_and_bad_values_are_refused() {
+        let e = Config::from_toml_str("[darf]\nnear_treshold = 0.3").unwrap_err().to_string();
+        assert!(e.contains("near_treshold"), "{e}");
+        assert!(Config::from_toml_str("[detector]\nconfidence = 2.0").is_err());
+        assert!(Config::from_toml_str("[depth]\npreset = \"midas-huge\"").is_err());
+    }
+}

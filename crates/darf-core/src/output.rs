@@ -1,0 +1,77 @@
+//! The per-frame result, as serialised to JSON (schema: `schema/frame.schema.json`).
+
+use serde::{Deserialize, Serialize};
+
+use crate::geometry::BBox;
+use crate::ranging::RangingInfo;
+
+/// One frame's result.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FrameResult {
+    /// Index of the frame in its input (0-based).
+    pub frame: u64,
+    /// Where the frame came from (file path or stream name).
+    pub source: String,
+    pub width: u32,
+    pub height: u32,
+    pub roi: RoiSummary,
+    pub detections: Vec<RangedDetection>,
+    /// How distances were computed.
+    pub ranging: RangingInfo,
+    pub timings_ms: Timings,
+}
+
+/// The DARF region: boxes in frame pixels and the fraction of the frame covered.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RoiSummary {
+    pub boxes: Vec<BBox>,
+    pub fraction: f32,
+}
+
+/// A detection with its depth and distance.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RangedDetection {
+    pub class_id: usize,
+    pub class: String,
+    pub confidence: f32,
+    /// `[x1, y1, x2, y2]` in frame pixels.
+    pub bbox: BBox,
+    /// SPEC §2.4 on the normalised depth map (1 = the frame's nearest); null if the box is empty.
+    #[serde(with = "nan_as_null")]
+    pub relative_depth: f32,
+    /// Metres from the camera; null when it could not be computed.
+    pub distance_m: Option<f32>,
+}
+
+/// Milliseconds per stage.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub struct Timings {
+    pub depth: f64,
+    pub darf: f64,
+    pub detect: f64,
+    pub ranging: f64,
+    pub total: f64,
+}
+
+impl FrameResult {
+    /// One compact JSON line.
+    pub fn to_json_line(&self) -> String {
+        serde_json::to_string(self).unwrap_or_else(|e| format!("{{\"error\":\"serialisation\",\"detail\":\"{e}\"}}"))
+    }
+}
+
+mod nan_as_null {
+    use serde::{Deserialize, Deserializer, Serializer};
+
+    pub fn serialize<S: Serializer>(v: &f32, s: S) -> Result<S::Ok, S::Error> {
+        if v.is_finite() {
+            s.serialize_f32(*v)
+        } else {
+            s.serialize_none()
+        }
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<f32, D::Error> {
+        Ok(Option::<f32>::deserialize(d)?.unwrap_or(f32::NAN))
+    }
+}

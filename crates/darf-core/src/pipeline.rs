@@ -1,0 +1,134 @@
+//! The whole method on one frame: depth → DARF → detection on the ROI → distances.
+
+use std::time::Instant;
+
+use image::RgbImage;
+
+use crate::config::Config;
+use crate::darf::{DarfFilter, Roi};
+use crate::depth::{DepthEstimator, DepthMap};
+use crate::detect::{self, Detector};
+use crate::error::{Error, Result};
+use crate::output::{FrameResult, RangedDetection, RoiSummary, Timings};
+use crate::ranging::Ranger;
+use crate::roi::{detect_full, detect_in_roi};
+
+/// The models and settings, loaded once, applied frame after frame.
+pub struct Pipeline {
+    depth: Box<dyn DepthEstimator>,
+    detector: Box<dyn Detector>,
+    filter: DarfFilter,
+    ranger: Ranger,
+    config: Config,
+}
+
+/// A frame's result with the maps it was computed from, for drawing and inspection.
+pub struct FrameOutput {
+    pub result: FrameResult,
+    pub depth: DepthMap,
+    pub roi: Roi,
+}
+
+impl Pipeline {
+    /// Loads the depth net and the detector named in `config`.
+    pub fn new(config: &Config) -> Result<Self> {
+        config.validate()?;
+        let depth = config.depth.preset.load(&config.depth_model_path(), &config.runtime)?;
+        let detector = detect::load(&config.detector_model_path(), config.detector.format, &config.runtime)?;
+        Pipeline::from_parts(config, depth, detector)
+    }
+
+    /// Builds a pipeline around already loaded stages (a custom depth net or detector).
+    pub fn from_parts(config: &Config, depth: Box<dyn DepthEstimator>, detector: Box<dyn Detector>) -> Result<Self> {
+        let ranger = Ranger::new(&config.ranging, depth.kind())?;
+        if config.darf.enabled && !detector.input_shape().is_dynamic() {
+            tracing::warn!(
+                detector = detector.name(),
+                "the detector has a fixed input size: each ROI crop is letterboxed up to it, so DARF cannot save detection time; export it with dynamic=True"
+            );
+        }
+        Ok(Pipeline { depth, detector, filter: DarfFilter::new(config.darf.clone()), ranger, config: config.clone() })
+    }
+
+    pub fn config(&self) -> &Config {
+        &self.config
+    }
+
+    pub fn detector(&mut self) -> &mut dyn Detector {
+        self.detector.as_mut()
+    }
+
+    pub fn depth_estimator(&mut self) -> &mut dyn DepthEstimator {
+        self.depth.as_mut()
+    }
+
+    /// Processes one frame.
+    pub fn process(&mut self, frame: &RgbImage, index: u64, source: &str) -> Result<FrameResult> {
+        Ok(self.process_with_maps(frame, index, source)?.result)
+    }
+
+    /// Processes one frame and keeps its depth map and ROI.
+    pub fn process_with_maps(&mut self, frame: &RgbImage, index: u64, source: &str) -> Result<FrameOutput> {
+        if frame.width() == 0 || frame.height() == 0 {
+            return Err(Error::Image {
+                source_name: source.to_owned(),
+                detail: format!("frame is {}×{}, nothing to process", frame.width(), frame.height()),
+            });
+        }
+        let start = Instant::now();
+        let depth = self.depth.estimate(frame)?;
+        let t_depth = start.elapsed();
+
+        let roi = if self.config.darf.enabled {
+            self.filter.apply(&depth)
+        } else {
+            Roi::full(frame.width(), frame.height())
+        };
+        let t_darf = start.elapsed();
+
+        let thresholds = self.config.detector.thresholds();
+        let imgsz = self.config.detector.imgsz;
+        let (detections, _) = if self.config.darf.enabled {
+            detect_in_roi(self.detector.as_mut(), frame, &roi, imgsz, &thresholds)?
+        } else {
+            detect_full(self.detector.as_mut(), frame, imgsz, &thresholds)?
+        };
+        let t_detect = start.elapsed();
+
+        let nearness = depth.nearness();
+        let detections = detections
+            .into_iter()
+            .map(|d| {
+                let range = self.ranger.range(&depth, &nearness, &d.bbox);
+                RangedDetection {
+                    class_id: d.class_id,
+                    class: d.class,
+                    confidence: d.confidence,
+                    bbox: d.bbox,
+                    relative_depth: range.relative_depth,
+                    distance_m: range.distance_m,
+                }
+            })
+            .collect();
+        let t_total = start.elapsed();
+
+        let ms = |d: std::time::Duration| d.as_secs_f64() * 1e3;
+        let result = FrameResult {
+            frame: index,
+            source: source.to_owned(),
+            width: frame.width(),
+            height: frame.height(),
+            roi: RoiSummary { boxes: roi.boxes.clone(), fraction: roi.fraction },
+            detections,
+            ranging: self.ranger.info(),
+            timings_ms: Timings {
+                depth: ms(t_depth),
+                darf: ms(t_darf - t_depth),
+                detect: ms(t_detect - t_darf),
+                ranging: ms(t_total - t_detect),
+                total: ms(t_total),
+            },
+        };
+        Ok(FrameOutput { result, depth, roi })
+    }
+}

@@ -1,0 +1,79 @@
+//! Detection on the DARF region (SPEC §2.3), and the full-frame baseline.
+//!
+//! Each ROI box is cropped and run through the detector at the pixel scale the full-frame
+//! detector would use (long side of the frame to `imgsz`), so a crop costs in proportion to
+//! its area. Boxes are mapped back to the frame, merged by NMS across crops, and kept only
+//! where their centre lies in the ROI mask.
+
+use image::{imageops, RgbImage};
+
+use crate::darf::Roi;
+use crate::detect::{nms, Detection, Detector, Thresholds};
+use crate::error::Result;
+
+/// What one detection pass cost, in network input pixels.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct DetectCost {
+    pub runs: usize,
+    pub input_pixels: u64,
+}
+
+/// The full-frame baseline: the whole frame, rectangular letterbox with the long side at `imgsz`.
+pub fn detect_full(
+    detector: &mut dyn Detector,
+    frame: &RgbImage,
+    imgsz: u32,
+    thresholds: &Thresholds,
+) -> Result<(Vec<Detection>, DetectCost)> {
+    let shape = detector.input_shape();
+    let scale = shape.frame_scale(frame.width(), frame.height(), imgsz);
+    let input = shape.size_for(frame.width(), frame.height(), scale);
+    let dets = detector.detect(frame, input, thresholds)?;
+    Ok((dets, DetectCost { runs: 1, input_pixels: input.0 as u64 * input.1 as u64 }))
+}
+
+/// Detection on the ROI's boxes only, at the full frame's pixel scale.
+pub fn detect_in_roi(
+    detector: &mut dyn Detector,
+    frame: &RgbImage,
+    roi: &Roi,
+    imgsz: u32,
+    thresholds: &Thresholds,
+) -> Result<(Vec<Detection>, DetectCost)> {
+    let shape = detector.input_shape();
+    let scale = shape.frame_scale(frame.width(), frame.height(), imgsz);
+    let mut all = Vec::new();
+    let mut cost = DetectCost::default();
+    for b in &roi.boxes {
+        let (x0, y0, x1, y1) = b.pixel_range(frame.width(), frame.height());
+        let (cw, ch) = (x1 - x0, y1 - y0);
+        if cw < 2 || ch < 2 {
+            continue;
+        }
+        let whole = (x0, y0, cw, ch) == (0, 0, frame.width(), frame.height());
+        let crop_owned;
+        let crop = if whole {
+            frame
+        } else {
+            crop_owned = imageops::crop_imm(frame, x0, y0, cw, ch).to_image();
+            &crop_owned
+        };
+        let input = shape.size_for(cw, ch, scale);
+        cost.runs += 1;
+        cost.input_pixels += input.0 as u64 * input.1 as u64;
+        for mut det in detector.detect(crop, input, thresholds)? {
+            det.bbox.x1 += x0 as f32;
+            det.bbox.x2 += x0 as f32;
+            det.bbox.y1 += y0 as f32;
+            det.bbox.y2 += y0 as f32;
+            all.push(det);
+        }
+    }
+    let mut merged = nms(all, thresholds.iou);
+    merged.retain(|d| {
+        let (cx, cy) = d.bbox.centre();
+        roi.contains(cx, cy)
+    });
+    merged.truncate(thresholds.max_detections);
+    Ok((merged, cost))
+}
