@@ -14,7 +14,15 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let mut darf = config.darf.clone();
     if let Ok(t) = std::env::var("EDGE") { darf.edge_threshold = t.parse()?; }
     if let Ok(t) = std::env::var("RANGE") { darf.near_range_m = t.parse()?; }
-    let (roi, debug) = DarfFilter::new(darf).apply_debug(&depth);
+    if let Ok(t) = std::env::var("GROUND") { darf.exclude_ground = true; darf.ground_min_slope = t.parse()?; }
+    let filter = DarfFilter::new(darf);
+    let t = std::time::Instant::now();
+    for _ in 0..20 { let _ = filter.apply(&depth); }
+    println!("apply: {:.2} ms", t.elapsed().as_secs_f64() * 1e3 / 20.0);
+    let t = std::time::Instant::now();
+    for _ in 0..20 { let _ = depth.nearness(); }
+    println!("nearness: {:.2} ms", t.elapsed().as_secs_f64() * 1e3 / 20.0);
+    let (roi, debug) = filter.apply_debug(&depth);
     let count = |v: &[bool]| v.iter().filter(|&&b| b).count();
     let total = debug.near.len();
     println!("work {}×{}", debug.work_width, debug.work_height);
@@ -23,5 +31,15 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         println!("component {:?}", c);
     }
     println!("roi {:?} fraction {:.3}", roi.boxes, roi.fraction);
+    if let Ok(out) = std::env::var("SAVE") {
+        // Near pixels white, edges red, labelled component boxes green.
+        let (w, h) = (debug.work_width as u32, debug.work_height as u32);
+        let mut img = image::RgbImage::new(w, h);
+        for (i, p) in img.pixels_mut().enumerate() {
+            let v = (debug.smoothed[i] * 120.0) as u8;
+            *p = if debug.edges[i] { image::Rgb([255, 0, 0]) } else if debug.near[i] { image::Rgb([255, 255, 255]) } else { image::Rgb([v, v, v]) };
+        }
+        img.save(out)?;
+    }
     Ok(())
 }

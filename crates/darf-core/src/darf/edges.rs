@@ -26,6 +26,29 @@ pub fn sobel_edges(src: &[f32], width: usize, threshold: f32, floor: f32) -> Vec
     out
 }
 
+/// Pixels that look like the road: nearness rising downwards (relative slope above
+/// `min_slope` per pixel) more than it changes sideways. Upright objects have nearly constant
+/// nearness down their height; the ground's inverse depth grows linearly below the horizon.
+pub fn ground(src: &[f32], width: usize, min_slope: f32, floor: f32) -> Vec<bool> {
+    let height = src.len() / width.max(1);
+    let mut out = vec![false; src.len()];
+    if width < 2 || height < 2 {
+        return out;
+    }
+    // Central differences inside, one-sided at the borders, so the bottom row is tested too.
+    let at = |x: usize, y: usize| src[y * width + x];
+    for y in 0..height {
+        let (ya, yb) = (y.saturating_sub(1), (y + 1).min(height - 1));
+        for x in 0..width {
+            let (xa, xb) = (x.saturating_sub(1), (x + 1).min(width - 1));
+            let dy = (at(x, yb) - at(x, ya)) / (yb - ya) as f32;
+            let dx = (at(xb, y) - at(xa, y)) / (xb - xa) as f32;
+            out[y * width + x] = dy > dx.abs() && dy > min_slope * (at(x, y).max(0.0) + floor);
+        }
+    }
+    out
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -44,5 +67,20 @@ mod tests {
         let (ef, en) = (sobel_edges(&far, w, 0.1, 0.0), sobel_edges(&near, w, 0.1, 0.0));
         assert_eq!(ef, en);
         assert!(ef[2 * w + 5]);
+    }
+}
+
+#[cfg(test)]
+mod ground_tests {
+    use super::ground;
+
+    #[test]
+    fn a_road_ramp_is_ground_an_upright_block_is_not() {
+        let (w, h) = (20usize, 20usize);
+        // Left half: nearness rising 0.02 per row (the road); right half: constant 0.5 (a wall).
+        let src: Vec<f32> = (0..w * h).map(|i| if i % w < 10 { 0.1 + 0.02 * (i / w) as f32 } else { 0.5 }).collect();
+        let g = ground(&src, w, 0.01, 0.05);
+        assert!((0..h).all(|y| g[y * w + 3]), "road column");
+        assert!((0..h).all(|y| !g[y * w + 15]), "wall column");
     }
 }

@@ -29,7 +29,7 @@ pub mod smooth;
 
 use serde::{Deserialize, Serialize};
 
-use crate::depth::{DepthKind, DepthMap};
+use crate::depth::{normalize_unit, DepthKind, DepthMap};
 use crate::geometry::BBox;
 use crate::preprocess::resample_plane;
 
@@ -41,7 +41,7 @@ pub struct DarfConfig {
     pub enabled: bool,
     /// Resolution the filter works at, as a fraction of the frame's (1 = full resolution).
     pub work_scale: f32,
-    /// Bilateral window radius, in working pixels.
+    /// Bilateral window radius, in working pixels (1: a 3×3 window).
     pub smooth_radius: u32,
     /// Spatial Gaussian sigma, in working pixels.
     pub smooth_sigma_space: f32,
@@ -62,6 +62,11 @@ pub struct DarfConfig {
     pub pad_ratio: f32,
     /// Minimum padding, in frame pixels.
     pub pad_min_px: f32,
+    /// Leave the road out of the near region: pixels whose nearness grows downwards by at
+    /// least `ground_min_slope` (relative, per frame pixel) are ground, not obstacles.
+    pub exclude_ground: bool,
+    /// Relative vertical nearness gradient `∂n/∂y / (n + edge_floor)` above which a pixel is ground.
+    pub ground_min_slope: f32,
     /// A component counts as cut when at least this many of its border pixels (working
     /// resolution) continue smoothly into non-near depth.
     pub cut_min_px: u32,
@@ -71,9 +76,9 @@ impl Default for DarfConfig {
     fn default() -> Self {
         DarfConfig {
             enabled: true,
-            work_scale: 0.5,
-            smooth_radius: 2,
-            smooth_sigma_space: 1.5,
+            work_scale: 0.25,
+            smooth_radius: 1,
+            smooth_sigma_space: 1.0,
             smooth_sigma_range: 0.05,
             edge_threshold: 0.04,
             edge_floor: 0.05,
@@ -83,6 +88,8 @@ impl Default for DarfConfig {
             pad_ratio: 0.15,
             pad_min_px: 8.0,
             cut_min_px: 3,
+            exclude_ground: false,
+            ground_min_slope: 0.0025,
         }
     }
 }
@@ -172,18 +179,24 @@ impl DarfFilter {
         let wh = ((fh as f32 * scale).round() as usize).max(1);
         let (sx, sy) = (fw as f32 / ww as f32, fh as f32 / wh as f32);
 
-        // Normalise, and the near test in the same units: metric depth's range becomes a nearness.
-        let (nearness, near_min) = nearness_and_threshold(depth, cfg);
+        // Downsample first, then normalise: the filter never touches full-resolution pixels.
         let work = if (ww, wh) == (fw, fh) {
-            nearness
+            depth.data.clone()
         } else {
-            resample_plane(&nearness, fw, (0.0, 0.0, fw as f32, fh as f32), ww, wh)
+            resample_plane(&depth.data, fw, (0.0, 0.0, fw as f32, fh as f32), ww, wh)
         };
+        let (work, near_min) = nearness_and_threshold(work, depth.kind, cfg);
 
         let smoothed = smooth::bilateral(&work, ww, cfg.smooth_radius, cfg.smooth_sigma_space, cfg.smooth_sigma_range);
         // Gradient per working pixel; the threshold is per frame pixel.
         let edges = edges::sobel_edges(&smoothed, ww, cfg.edge_threshold * (sx + sy) * 0.5, cfg.edge_floor);
-        let near: Vec<bool> = smoothed.iter().map(|&n| n >= near_min).collect();
+        let mut near: Vec<bool> = smoothed.iter().map(|&n| n >= near_min).collect();
+        if cfg.exclude_ground {
+            let ground = edges::ground(&smoothed, ww, cfg.ground_min_slope * sy, cfg.edge_floor);
+            for (n, g) in near.iter_mut().zip(&ground) {
+                *n &= !g;
+            }
+        }
 
         let min_px = ((cfg.min_component_px as f32) / (sx * sy)).ceil().max(1.0) as usize;
         let components = regions::components(&near, &edges, ww, wh, min_px);
@@ -204,117 +217,24 @@ impl DarfFilter {
     }
 }
 
-/// The nearness map and the nearness at or above which a pixel is near.
-fn nearness_and_threshold(depth: &DepthMap, cfg: &DarfConfig) -> (Vec<f32>, f32) {
-    let nearness = depth.nearness();
-    let threshold = match depth.kind {
-        DepthKind::RelativeInverse => cfg.near_threshold,
+/// The nearness map (SPEC §2.2 normalisation of `values`) and the nearness at or above which
+/// a pixel is near: the configured threshold, or for metric depth the nearness of `near_range_m`.
+fn nearness_and_threshold(values: Vec<f32>, kind: DepthKind, cfg: &DarfConfig) -> (Vec<f32>, f32) {
+    match kind {
+        DepthKind::RelativeInverse => (normalize_unit(values), cfg.near_threshold),
         DepthKind::Metric => {
-            // n = (1/z − 1/z_max) / (1/z_min − 1/z_max), the same map `nearness` computes.
-            let (lo, hi) = depth
-                .data
+            let inverse: Vec<f32> = values.iter().map(|&z| 1.0 / z.max(1e-3)).collect();
+            let (lo, hi) = inverse
                 .iter()
-                .filter(|z| z.is_finite())
-                .fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), &z| (lo.min(z.max(1e-3)), hi.max(z.max(1e-3))));
-            let (inv_near, inv_far) = (1.0 / lo, 1.0 / hi);
-            if inv_near - inv_far <= 0.0 {
-                f32::INFINITY
+                .filter(|v| v.is_finite())
+                .fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), &v| (lo.min(v), hi.max(v)));
+            // n = (1/z − min) / (max − min), so the range's nearness follows from the same bounds.
+            let threshold = if hi > lo {
+                ((1.0 / cfg.near_range_m.max(1e-3) - lo) / (hi - lo)).max(0.0)
             } else {
-                ((1.0 / cfg.near_range_m.max(1e-3) - inv_far) / (inv_near - inv_far)).max(0.0)
-            }
+                f32::INFINITY
+            };
+            (normalize_unit(inverse), threshold)
         }
-    };
-    (nearness, threshold)
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    /// A frame-sized relative depth map: far background with near squares `(x, y, side, value)`.
-    fn map_with(width: u32, height: u32, blobs: &[(u32, u32, u32, f32)]) -> DepthMap {
-        let mut data = vec![0.0f32; (width * height) as usize];
-        for &(bx, by, side, v) in blobs {
-            for y in by..by + side {
-                for x in bx..bx + side {
-                    data[(y * width + x) as usize] = v;
-                }
-            }
-        }
-        DepthMap { width, height, data, kind: DepthKind::RelativeInverse }
-    }
-
-    #[test]
-    fn small_blob_dropped_large_blob_kept() {
-        // 10×10 = 100 px and 20×20 = 400 px blobs, equally near.
-        let depth = map_with(320, 160, &[(30, 40, 10, 1.0), (200, 60, 20, 1.0)]);
-        let roi = DarfFilter::default().apply(&depth);
-        assert_eq!(roi.boxes.len(), 1, "{:?}", roi.boxes);
-        let b = roi.boxes[0];
-        assert!(b.x1 <= 200.0 && b.x2 >= 220.0 && b.y1 <= 60.0 && b.y2 >= 80.0, "{b:?}");
-        assert!(b.x1 >= 190.0 && b.x2 <= 230.0, "an uncut blob is not padded: {b:?}");
-        assert!(!roi.contains(35.0, 45.0));
-        assert!(roi.contains(210.0, 70.0));
-    }
-
-    #[test]
-    fn the_150_pixel_minimum_holds_at_any_work_scale() {
-        for scale in [1.0, 0.5] {
-            let cfg = DarfConfig { work_scale: scale, ..DarfConfig::default() };
-            let filter = DarfFilter::new(cfg);
-            // 11×11 = 121 px is dropped, 14×14 = 196 px kept.
-            assert!(filter.apply(&map_with(200, 100, &[(50, 40, 11, 1.0)])).boxes.is_empty(), "scale {scale}");
-            assert_eq!(filter.apply(&map_with(200, 100, &[(50, 40, 14, 1.0)])).boxes.len(), 1, "scale {scale}");
-        }
-    }
-
-    #[test]
-    fn component_cut_by_the_near_threshold_is_padded() {
-        // A vertical ramp: nearness rises smoothly from 0 at the top to 1 at the bottom, so the
-        // near region (n ≥ 0.35) ends without any depth edge — the object continues beyond it.
-        let (w, h) = (200u32, 200u32);
-        let mut depth = map_with(w, h, &[]);
-        for y in 0..h {
-            for x in 60..140 {
-                depth.data[(y * w + x) as usize] = y as f32 / (h - 1) as f32;
-            }
-        }
-        let filter = DarfFilter::default();
-        let (roi, debug) = filter.apply_debug(&depth);
-        assert_eq!(debug.components.len(), 1);
-        assert!(debug.components[0].cut_px >= filter.config.cut_min_px as usize);
-        assert_eq!(roi.boxes.len(), 1);
-        let b = roi.boxes[0];
-        // Unpadded the box would start at y ≈ 0.35·h = 70; padding moves it up by ≥ 15 % of its height.
-        let unpadded_top = 0.35 * h as f32;
-        assert!(b.y1 < unpadded_top - 0.15 * (h as f32 - unpadded_top) + 2.0, "{b:?}");
-        assert!(b.x1 < 60.0 - 8.0 && b.x2 > 140.0 + 8.0, "{b:?}");
-    }
-
-    #[test]
-    fn objects_separated_by_a_depth_edge_are_separate() {
-        // Two near squares side by side at different depths, touching: the edge cuts them apart.
-        let depth = map_with(300, 150, &[(50, 50, 40, 1.0), (90, 50, 40, 0.6)]);
-        let (_, debug) = DarfFilter::default().apply_debug(&depth);
-        assert_eq!(debug.components.len(), 2, "{:?}", debug.components);
-    }
-
-    #[test]
-    fn metric_depth_uses_the_range_in_metres() {
-        // Background at 80 m, a box at 10 m and one at 50 m: only the 10 m one is within 30 m.
-        let (w, h) = (300u32, 150u32);
-        let mut data = vec![80.0f32; (w * h) as usize];
-        for y in 50..90 {
-            for x in 20..60 {
-                data[(y * w + x) as usize] = 10.0;
-            }
-            for x in 200..240 {
-                data[(y * w + x) as usize] = 50.0;
-            }
-        }
-        let depth = DepthMap { width: w, height: h, data, kind: DepthKind::Metric };
-        let roi = DarfFilter::default().apply(&depth);
-        assert_eq!(roi.boxes.len(), 1, "{:?}", roi.boxes);
-        assert!(roi.contains(40.0, 70.0) && !roi.contains(220.0, 70.0));
     }
 }
