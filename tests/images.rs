@@ -158,3 +158,17 @@ fn intra_op_threads_are_configurable() {
     let dets = bus_detections(&cfg);
     assert!(count(&dets, "bus") >= 1);
 }
+
+#[test]
+fn per_frame_options_override_the_configuration() {
+    let mut pipeline = Pipeline::new(&config()).unwrap();
+    let frame = read_image(&data("street/bus.jpg")).unwrap();
+    let options = darf_core::FrameOptions { darf: Some(false), confidence: Some(0.8) };
+    let out = pipeline.process_with(&frame, 0, "bus.jpg", &options).unwrap();
+    assert_eq!(out.result.roi.fraction, 1.0);
+    assert!(out.result.detections.iter().all(|d| d.confidence >= 0.8));
+    let all = pipeline.process(&frame, 0, "bus.jpg").unwrap();
+    assert!(all.detections.len() > out.result.detections.len());
+    let bad = darf_core::FrameOptions { confidence: Some(1.5), ..Default::default() };
+    assert!(pipeline.process_with(&frame, 0, "bus.jpg", &bad).is_err());
+}

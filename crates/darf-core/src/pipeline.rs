@@ -22,6 +22,16 @@ pub struct Pipeline {
     config: Config,
 }
 
+/// Per-frame overrides of the configuration, for callers (like a server) that let each
+/// request choose.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct FrameOptions {
+    /// Run DARF (`Some(false)`: the full-frame baseline); `None` keeps the configured choice.
+    pub darf: Option<bool>,
+    /// Minimum detection confidence; `None` keeps the configured one.
+    pub confidence: Option<f32>,
+}
+
 /// A frame's result with the maps it was computed from, for drawing and inspection.
 pub struct FrameOutput {
     pub result: FrameResult,
@@ -69,6 +79,25 @@ impl Pipeline {
 
     /// Processes one frame and keeps its depth map and ROI.
     pub fn process_with_maps(&mut self, frame: &RgbImage, index: u64, source: &str) -> Result<FrameOutput> {
+        self.process_with(frame, index, source, &FrameOptions::default())
+    }
+
+    /// Processes one frame with per-frame overrides, keeping its depth map and ROI.
+    pub fn process_with(
+        &mut self,
+        frame: &RgbImage,
+        index: u64,
+        source: &str,
+        options: &FrameOptions,
+    ) -> Result<FrameOutput> {
+        let use_darf = options.darf.unwrap_or(self.config.darf.enabled);
+        let mut thresholds = self.config.detector.thresholds();
+        if let Some(c) = options.confidence {
+            if !(0.0..=1.0).contains(&c) {
+                return Err(Error::Config(format!("confidence must be in [0, 1], got {c}")));
+            }
+            thresholds.confidence = c;
+        }
         if frame.width() == 0 || frame.height() == 0 {
             return Err(Error::Image {
                 source_name: source.to_owned(),
@@ -79,16 +108,15 @@ impl Pipeline {
         let depth = self.depth.estimate(frame)?;
         let t_depth = start.elapsed();
 
-        let roi = if self.config.darf.enabled {
+        let roi = if use_darf {
             self.filter.apply(&depth)
         } else {
             Roi::full(frame.width(), frame.height())
         };
         let t_darf = start.elapsed();
 
-        let thresholds = self.config.detector.thresholds();
         let imgsz = self.config.detector.imgsz;
-        let (detections, _) = if self.config.darf.enabled {
+        let (detections, _) = if use_darf {
             detect_in_roi(self.detector.as_mut(), frame, &roi, imgsz, &thresholds)?
         } else {
             detect_full(self.detector.as_mut(), frame, imgsz, &thresholds)?
