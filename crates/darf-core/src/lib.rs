@@ -41,4 +41,4 @@ pub use config::Config;
 pub use error::{Error, Result};
 pub use geometry::BBox;
 pub use output::FrameResult;
-pub use pipeline::{FrameOptions, FrameOutput, Pipeline};
+pub use pipeline::{DepthStage, DetectStage, FrameDepth, FrameOptions, FrameOutput, Pipeline};

@@ -1,6 +1,9 @@
 //! The whole method on one frame: depth → DARF → detection on the ROI → distances.
+//!
+//! [`Pipeline`] runs both halves in turn. For throughput they split into a [`DepthStage`] and a
+//! [`DetectStage`] that can run on separate threads, one frame apart.
 
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use image::RgbImage;
 
@@ -12,15 +15,6 @@ use crate::error::{Error, Result};
 use crate::output::{FrameResult, RangedDetection, RoiSummary, Timings};
 use crate::ranging::Ranger;
 use crate::roi::{detect_full, detect_in_roi};
-
-/// The models and settings, loaded once, applied frame after frame.
-pub struct Pipeline {
-    depth: Box<dyn DepthEstimator>,
-    detector: Box<dyn Detector>,
-    filter: DarfFilter,
-    ranger: Ranger,
-    config: Config,
-}
 
 /// Per-frame overrides of the configuration, for callers (like a server) that let each
 /// request choose.
@@ -39,53 +33,58 @@ pub struct FrameOutput {
     pub roi: Roi,
 }
 
-impl Pipeline {
-    /// Loads the depth net and the detector named in `config`.
-    pub fn new(config: &Config) -> Result<Self> {
-        config.validate()?;
-        let depth = config.depth.preset.load(&config.depth_model_path(), &config.runtime)?;
-        let detector = detect::load(&config.detector_model_path(), config.detector.format, &config.runtime)?;
-        Pipeline::from_parts(config, depth, detector)
+/// A frame's depth, the output of the first stage.
+pub struct FrameDepth {
+    pub depth: DepthMap,
+    pub elapsed: Duration,
+}
+
+/// Stage one: the depth network.
+pub struct DepthStage {
+    estimator: Box<dyn DepthEstimator>,
+}
+
+impl DepthStage {
+    pub fn new(estimator: Box<dyn DepthEstimator>) -> Self {
+        DepthStage { estimator }
     }
 
-    /// Builds a pipeline around already loaded stages (a custom depth net or detector).
-    pub fn from_parts(config: &Config, depth: Box<dyn DepthEstimator>, detector: Box<dyn Detector>) -> Result<Self> {
-        let ranger = Ranger::new(&config.ranging, depth.kind())?;
-        if config.darf.enabled && !detector.input_shape().is_dynamic() {
-            tracing::warn!(
-                detector = detector.name(),
-                "the detector has a fixed input size: each ROI crop is letterboxed up to it, so DARF cannot save detection time; export it with dynamic=True"
-            );
+    pub fn estimator(&mut self) -> &mut dyn DepthEstimator {
+        self.estimator.as_mut()
+    }
+
+    /// Estimates the depth of one frame, refusing empty frames.
+    pub fn run(&mut self, frame: &RgbImage, source: &str) -> Result<FrameDepth> {
+        if frame.width() == 0 || frame.height() == 0 {
+            return Err(Error::Image {
+                source_name: source.to_owned(),
+                detail: format!("frame is {}×{}, nothing to process", frame.width(), frame.height()),
+            });
         }
-        Ok(Pipeline { depth, detector, filter: DarfFilter::new(config.darf.clone()), ranger, config: config.clone() })
+        let start = Instant::now();
+        let depth = self.estimator.estimate(frame)?;
+        Ok(FrameDepth { depth, elapsed: start.elapsed() })
     }
+}
 
-    pub fn config(&self) -> &Config {
-        &self.config
-    }
+/// Stage two: DARF, detection on the ROI, ranging.
+pub struct DetectStage {
+    detector: Box<dyn Detector>,
+    filter: DarfFilter,
+    ranger: Ranger,
+    config: Config,
+}
 
+impl DetectStage {
     pub fn detector(&mut self) -> &mut dyn Detector {
         self.detector.as_mut()
     }
 
-    pub fn depth_estimator(&mut self) -> &mut dyn DepthEstimator {
-        self.depth.as_mut()
-    }
-
-    /// Processes one frame.
-    pub fn process(&mut self, frame: &RgbImage, index: u64, source: &str) -> Result<FrameResult> {
-        Ok(self.process_with_maps(frame, index, source)?.result)
-    }
-
-    /// Processes one frame and keeps its depth map and ROI.
-    pub fn process_with_maps(&mut self, frame: &RgbImage, index: u64, source: &str) -> Result<FrameOutput> {
-        self.process_with(frame, index, source, &FrameOptions::default())
-    }
-
-    /// Processes one frame with per-frame overrides, keeping its depth map and ROI.
-    pub fn process_with(
+    /// Finishes one frame given its depth.
+    pub fn run(
         &mut self,
         frame: &RgbImage,
+        depth: FrameDepth,
         index: u64,
         source: &str,
         options: &FrameOptions,
@@ -98,21 +97,15 @@ impl Pipeline {
             }
             thresholds.confidence = c;
         }
-        if frame.width() == 0 || frame.height() == 0 {
+        let FrameDepth { depth, elapsed: t_depth } = depth;
+        if (depth.width, depth.height) != frame.dimensions() {
             return Err(Error::Image {
                 source_name: source.to_owned(),
-                detail: format!("frame is {}×{}, nothing to process", frame.width(), frame.height()),
+                detail: format!("depth map {}×{} does not match the frame {}×{}", depth.width, depth.height, frame.width(), frame.height()),
             });
         }
         let start = Instant::now();
-        let depth = self.depth.estimate(frame)?;
-        let t_depth = start.elapsed();
-
-        let roi = if use_darf {
-            self.filter.apply(&depth)
-        } else {
-            Roi::full(frame.width(), frame.height())
-        };
+        let roi = if use_darf { self.filter.apply(&depth) } else { Roi::full(frame.width(), frame.height()) };
         let t_darf = start.elapsed();
 
         let imgsz = self.config.detector.imgsz;
@@ -138,9 +131,9 @@ impl Pipeline {
                 }
             })
             .collect();
-        let t_total = start.elapsed();
+        let t_all = start.elapsed();
 
-        let ms = |d: std::time::Duration| d.as_secs_f64() * 1e3;
+        let ms = |d: Duration| d.as_secs_f64() * 1e3;
         let result = FrameResult {
             frame: index,
             source: source.to_owned(),
@@ -151,12 +144,82 @@ impl Pipeline {
             ranging: self.ranger.info(),
             timings_ms: Timings {
                 depth: ms(t_depth),
-                darf: ms(t_darf - t_depth),
+                darf: ms(t_darf),
                 detect: ms(t_detect - t_darf),
-                ranging: ms(t_total - t_detect),
-                total: ms(t_total),
+                ranging: ms(t_all - t_detect),
+                total: ms(t_depth + t_all),
             },
         };
         Ok(FrameOutput { result, depth, roi })
+    }
+}
+
+/// The models and settings, loaded once, applied frame after frame.
+pub struct Pipeline {
+    depth: DepthStage,
+    detect: DetectStage,
+}
+
+impl Pipeline {
+    /// Loads the depth net and the detector named in `config`.
+    pub fn new(config: &Config) -> Result<Self> {
+        config.validate()?;
+        let depth = config.depth.preset.load(&config.depth_model_path(), &config.runtime)?;
+        let detector = detect::load(&config.detector_model_path(), config.detector.format, &config.runtime)?;
+        Pipeline::from_parts(config, depth, detector)
+    }
+
+    /// Builds a pipeline around already loaded stages (a custom depth net or detector).
+    pub fn from_parts(config: &Config, depth: Box<dyn DepthEstimator>, detector: Box<dyn Detector>) -> Result<Self> {
+        let ranger = Ranger::new(&config.ranging, depth.kind())?;
+        if config.darf.enabled && !detector.input_shape().is_dynamic() {
+            tracing::warn!(
+                detector = detector.name(),
+                "the detector has a fixed input size: each ROI crop is letterboxed up to it, so DARF cannot save detection time; export it with dynamic=True"
+            );
+        }
+        Ok(Pipeline {
+            depth: DepthStage::new(depth),
+            detect: DetectStage { detector, filter: DarfFilter::new(config.darf.clone()), ranger, config: config.clone() },
+        })
+    }
+
+    pub fn config(&self) -> &Config {
+        &self.detect.config
+    }
+
+    pub fn detector(&mut self) -> &mut dyn Detector {
+        self.detect.detector()
+    }
+
+    pub fn depth_estimator(&mut self) -> &mut dyn DepthEstimator {
+        self.depth.estimator()
+    }
+
+    /// The two stages, to run on separate threads.
+    pub fn into_stages(self) -> (DepthStage, DetectStage) {
+        (self.depth, self.detect)
+    }
+
+    /// Processes one frame.
+    pub fn process(&mut self, frame: &RgbImage, index: u64, source: &str) -> Result<FrameResult> {
+        Ok(self.process_with_maps(frame, index, source)?.result)
+    }
+
+    /// Processes one frame and keeps its depth map and ROI.
+    pub fn process_with_maps(&mut self, frame: &RgbImage, index: u64, source: &str) -> Result<FrameOutput> {
+        self.process_with(frame, index, source, &FrameOptions::default())
+    }
+
+    /// Processes one frame with per-frame overrides, keeping its depth map and ROI.
+    pub fn process_with(
+        &mut self,
+        frame: &RgbImage,
+        index: u64,
+        source: &str,
+        options: &FrameOptions,
+    ) -> Result<FrameOutput> {
+        let depth = self.depth.run(frame, source)?;
+        self.detect.run(frame, depth, index, source, options)
     }
 }
