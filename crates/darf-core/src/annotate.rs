@@ -6,9 +6,12 @@ use imageproc::rect::Rect;
 
 use crate::depth::DepthMap;
 use crate::geometry::BBox;
-use crate::output::FrameResult;
+use crate::darf::Roi;
+use crate::output::{FrameResult, RangedDetection};
 
-const ROI_COLOUR: Rgb<u8> = Rgb([0, 255, 255]);
+/// Colour of the ROI outline.
+pub const ROI_RGB: [u8; 3] = [0, 255, 255];
+const ROI_COLOUR: Rgb<u8> = Rgb(ROI_RGB);
 const TEXT_COLOUR: Rgb<u8> = Rgb([255, 255, 255]);
 /// Label glyphs are the 8×8 font scaled by this.
 const TEXT_SCALE: u32 = 2;
@@ -30,11 +33,9 @@ pub fn annotate(frame: &RgbImage, result: &FrameResult) -> RgbImage {
     let mut out = frame.clone();
     draw_roi(&mut out, &result.roi.boxes);
     for det in &result.detections {
-        let colour = class_colour(det.class_id);
+        let colour = Rgb(class_rgb(det.class_id));
         draw_box(&mut out, &det.bbox, colour, 2);
-        let distance = det.distance_m.map_or_else(|| "?".to_owned(), |d| format!("{d:.1}m"));
-        let label = format!("{} {:.2} {}", det.class, det.confidence, distance);
-        draw_label(&mut out, det.bbox.x1 as i32, det.bbox.y1 as i32, &label, colour);
+        draw_label(&mut out, det.bbox.x1 as i32, det.bbox.y1 as i32, &label(det), colour);
     }
     out
 }
@@ -83,8 +84,26 @@ fn draw_label(image: &mut RgbImage, x: i32, y: i32, text: &str, background: Rgb<
     }
 }
 
+/// The label of a detection: class, confidence, metres.
+pub fn label(det: &RangedDetection) -> String {
+    let distance = det.distance_m.map_or_else(|| "?".to_owned(), |d| format!("{d:.1}m"));
+    format!("{} {:.2} {}", det.class, det.confidence, distance)
+}
+
+/// Darkens the frame outside the ROI, so what the detector did not look at stands out.
+pub fn shade_outside(image: &mut RgbImage, roi: &Roi) {
+    if roi.width != image.width() || roi.height != image.height() {
+        return;
+    }
+    for (p, &inside) in image.pixels_mut().zip(&roi.mask) {
+        if !inside {
+            p.0 = p.0.map(|v| v / 2);
+        }
+    }
+}
+
 /// A distinct, stable colour per class id.
-fn class_colour(class_id: usize) -> Rgb<u8> {
+pub fn class_rgb(class_id: usize) -> [u8; 3] {
     let c = colorous::CATEGORY10[class_id % colorous::CATEGORY10.len()];
-    Rgb([c.r, c.g, c.b])
+    [c.r, c.g, c.b]
 }

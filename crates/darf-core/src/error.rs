@@ -25,9 +25,17 @@ pub enum Error {
     #[error("image {source_name}: {detail}")]
     Image { source_name: String, detail: String },
 
+    /// A video file or stream could not be opened, decoded or written.
+    #[error("video {source_name}: {detail}")]
+    Video { source_name: String, detail: String },
+
     /// The configuration is invalid.
     #[error("configuration: {0}")]
     Config(String),
+
+    /// A line of a data file (labels, calibration, samples) is malformed.
+    #[error("{path}:{line}: {detail}")]
+    Parse { path: PathBuf, line: usize, detail: String },
 
     /// A file could not be read or written.
     #[error("{path}: {source}")]

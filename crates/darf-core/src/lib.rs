@@ -36,9 +36,12 @@ pub mod preprocess;
 pub mod ranging;
 pub mod roi;
 pub mod runtime;
+#[cfg(feature = "video")]
+pub mod video;
 
 pub use config::Config;
 pub use error::{Error, Result};
+pub mod sink;
 pub use geometry::BBox;
 pub use output::FrameResult;
 pub use pipeline::{DepthStage, DetectStage, FrameDepth, FrameOptions, FrameOutput, Pipeline};

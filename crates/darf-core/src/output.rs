@@ -12,6 +12,9 @@ pub struct FrameResult {
     pub frame: u64,
     /// Where the frame came from (file path or stream name).
     pub source: String,
+    /// Presentation time of a video frame from the stream's start, milliseconds.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub timestamp_ms: Option<f64>,
     pub width: u32,
     pub height: u32,
     pub roi: RoiSummary,

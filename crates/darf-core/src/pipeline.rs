@@ -149,6 +149,7 @@ impl DetectStage {
                 ranging: ms(t_all - t_detect),
                 total: ms(t_depth + t_all),
             },
+            timestamp_ms: None,
         };
         Ok(FrameOutput { result, depth, roi })
     }

@@ -1,0 +1,49 @@
+//! Annotated frames and colourised depth maps as image files.
+
+use std::path::{Path, PathBuf};
+
+use image::RgbImage;
+
+use super::FrameSink;
+use crate::annotate;
+use crate::error::{Error, Result};
+use crate::pipeline::FrameOutput;
+
+/// Saves `<stem>.darf.png` (boxes, labels, ROI) and `<stem>.depth.png` (colourised depth with
+/// the ROI outline) per frame into a folder. The stem is the source file's, or the frame
+/// number for video.
+pub struct ImageDirSink {
+    dir: PathBuf,
+}
+
+impl ImageDirSink {
+    pub fn create(dir: &Path) -> Result<Self> {
+        std::fs::create_dir_all(dir).map_err(|source| Error::Io { path: dir.to_owned(), source })?;
+        Ok(ImageDirSink { dir: dir.to_owned() })
+    }
+
+    fn save(&self, image: &RgbImage, name: String) -> Result<()> {
+        let path = self.dir.join(name);
+        image.save(&path).map_err(|e| Error::Image { source_name: path.display().to_string(), detail: format!("cannot write: {e}") })
+    }
+}
+
+impl FrameSink for ImageDirSink {
+    fn write(&mut self, image: &RgbImage, output: &FrameOutput) -> Result<()> {
+        let result = &output.result;
+        let stem = match result.timestamp_ms {
+            Some(_) => format!("frame_{:06}", result.frame),
+            None => Path::new(&result.source)
+                .file_stem()
+                .map_or_else(|| format!("frame_{:06}", result.frame), |s| s.to_string_lossy().into_owned()),
+        };
+        self.save(&annotate::annotate(image, result), format!("{stem}.darf.png"))?;
+        let mut depth = annotate::colourise_depth(&output.depth);
+        annotate::draw_roi(&mut depth, &output.roi.boxes);
+        self.save(&depth, format!("{stem}.depth.png"))
+    }
+
+    fn finish(&mut self) -> Result<()> {
+        Ok(())
+    }
+}
