@@ -1,20 +1,36 @@
-//! The main job: every frame of an image or a folder of images through the pipeline.
+//! The main job: every selected frame of an image, a folder or a video through the pipeline,
+//! into any combination of outputs.
+//!
+//! Frames flow through four stages — read/decode, depth, DARF + detection + ranging, outputs —
+//! on their own threads, joined by bounded queues, so decoding, both networks and encoding
+//! overlap; each stage keeps frame order, so results come out in frame order.
 
-use std::fs::File;
-use std::io::{BufWriter, Write};
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::process::ExitCode;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::mpsc::{sync_channel, SyncSender};
+use std::sync::Arc;
+use std::thread;
+use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
 use clap::Args;
-use darf_core::{annotate, input, FrameOutput, FrameResult, Pipeline};
+use darf_core::sink::{FailedFrame, FrameSink, ImageDirSink, JsonlSink, McapSink};
+use darf_core::{DepthStage, DetectStage, FrameDepth, FrameOptions, FrameOutput, FrameResult, Pipeline};
+use image::RgbImage;
+use indicatif::ProgressStyle;
+use tracing_indicatif::span_ext::IndicatifSpanExt;
 
 use crate::options::ModelArgs;
+use crate::source::{self, Item, Selection, SourceInfo};
+
+/// Frames waiting between two stages: enough to absorb jitter, few enough to bound memory.
+const QUEUE: usize = 2;
 
 #[derive(Debug, Args)]
 pub struct RunArgs {
-    /// An image, or a folder of images.
-    pub input: Option<PathBuf>,
+    /// An image, a folder of images, a video file, or a stream URL (rtsp://, http://).
+    pub input: Option<String>,
 
     #[command(flatten)]
     pub models: ModelArgs,
@@ -27,13 +43,56 @@ pub struct RunArgs {
     #[arg(long, value_name = "PATH|-")]
     pub jsonl: Option<String>,
 
+    /// Record an MCAP file (camera image, annotations, depth, results) that Foxglove opens.
+    #[arg(long, value_name = "PATH")]
+    pub mcap: Option<PathBuf>,
+
+    /// Write an annotated H.264 MP4 at the source's frame rate.
+    #[arg(long, value_name = "PATH")]
+    pub out_video: Option<PathBuf>,
+
     /// Save annotated images and colourised depth maps here.
     #[arg(long, value_name = "DIR")]
     pub save_dir: Option<PathBuf>,
 
-    /// No per-frame summary on standard error.
+    /// Process every Nth frame.
+    #[arg(long, value_name = "N", default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..))]
+    pub every: u64,
+
+    /// Skip the frames before this index.
+    #[arg(long, value_name = "INDEX", default_value_t = 0)]
+    pub start: u64,
+
+    /// Stop after this many processed frames.
+    #[arg(long, value_name = "N")]
+    pub max_frames: Option<u64>,
+
+    /// Give up on a stream that cannot be opened or stops sending for this many seconds.
+    #[arg(long, value_name = "SECONDS", default_value_t = 10.0)]
+    pub timeout: f64,
+
+    /// Run all stages on one thread, one frame at a time (for comparison).
+    #[arg(long)]
+    pub serial: bool,
+
+    /// No progress bar or per-frame lines on standard error.
     #[arg(long, short)]
     pub quiet: bool,
+}
+
+/// A frame after the last pipeline stage.
+struct Done {
+    index: u64,
+    timestamp_ms: Option<f64>,
+    source: String,
+    decode_ms: f64,
+    outcome: std::result::Result<(RgbImage, FrameOutput), String>,
+}
+
+impl Done {
+    fn failed(f: FailedFrame, decode_ms: f64) -> Self {
+        Done { index: f.index, timestamp_ms: f.timestamp_ms, source: f.source, decode_ms, outcome: Err(f.error) }
+    }
 }
 
 pub fn run(args: RunArgs) -> Result<ExitCode> {
@@ -42,63 +101,278 @@ pub fn run(args: RunArgs) -> Result<ExitCode> {
         print!("{}", config.to_toml());
         return Ok(ExitCode::SUCCESS);
     }
-    let Some(input_path) = args.input.as_deref() else {
-        bail!("no INPUT given (an image or a folder of images); see --help");
+    let Some(input) = args.input.clone() else {
+        bail!("no INPUT given (an image, a folder of images, a video or a stream URL); see --help");
     };
-    let files = input::list_images(input_path)?;
-    if files.is_empty() {
-        bail!("{}: no images (looked for {})", input_path.display(), input::IMAGE_EXTENSIONS.join(", "));
+    if !(args.timeout > 0.0) {
+        bail!("--timeout must be positive");
     }
-    let mut pipeline = Pipeline::new(&config).context("loading models")?;
-
-    let mut jsonl: Option<Box<dyn Write>> = match args.jsonl.as_deref() {
-        None => None,
-        Some("-") => Some(Box::new(std::io::stdout().lock())),
-        Some(path) => Some(Box::new(BufWriter::new(
-            File::create(path).with_context(|| format!("cannot create {path}"))?,
-        ))),
-    };
-    if let Some(dir) = &args.save_dir {
-        std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
-    }
-
-    let (mut done, mut failed, mut total_ms) = (0usize, 0usize, 0.0f64);
-    for (index, path) in files.iter().enumerate() {
-        let source = path.display().to_string();
-        let outcome = input::read_image(path)
-            .and_then(|frame| Ok((pipeline.process_with_maps(&frame, index as u64, &source)?, frame)));
-        match outcome {
-            Ok((out, frame)) => {
-                done += 1;
-                total_ms += out.result.timings_ms.total;
-                if let Some(w) = jsonl.as_mut() {
-                    writeln!(w, "{}", out.result.to_json_line()).context("writing JSONL")?;
-                }
-                if let Some(dir) = &args.save_dir {
-                    save_images(dir, path, &frame, &out)?;
-                }
-                if !args.quiet {
-                    eprintln!("{}", summary_line(&out.result));
-                }
+    let stop = Arc::new(AtomicBool::new(false));
+    {
+        let stop = stop.clone();
+        // A second Ctrl-C while outputs are being closed falls through to the default handler.
+        let _ = ctrlc::set_handler(move || {
+            if stop.swap(true, Ordering::SeqCst) {
+                std::process::exit(130);
             }
-            Err(e) => {
-                failed += 1;
-                eprintln!("error: {e}");
-                if let Some(w) = jsonl.as_mut() {
-                    let line = serde_json::json!({"frame": index, "source": source, "error": e.to_string()});
-                    writeln!(w, "{line}").context("writing JSONL")?;
+        });
+    }
+    let selection = Selection { start: args.start, every: args.every, max: args.max_frames };
+    let timeout = Duration::from_secs_f64(args.timeout);
+
+    // Open the source first, so a bad input is refused before models load.
+    let (info, items) = source::open(&input, selection, timeout, stop.clone())?;
+    let pipeline = Pipeline::new(&config).context("loading models")?;
+    let mut sinks = open_sinks(&args, &info)?;
+
+    let expected = info.frames.map(|n| selection.count(n));
+    let progress = Progress::new(&args, &info, expected);
+    let started = Instant::now();
+    let mut summary = Summary::default();
+    let mut write = |done: Done| -> Result<()> {
+        summary.add(&done);
+        match &done.outcome {
+            Ok((image, output)) => {
+                for sink in sinks.iter_mut() {
+                    sink.write(image, output)?;
                 }
+                progress.frame(Some(&output.result));
+            }
+            Err(error) => {
+                let failed = FailedFrame {
+                    index: done.index,
+                    timestamp_ms: done.timestamp_ms,
+                    source: done.source.clone(),
+                    error: error.clone(),
+                };
+                for sink in sinks.iter_mut() {
+                    sink.write_failed(&failed)?;
+                }
+                progress.failed(&failed);
             }
         }
+        Ok(())
+    };
+
+    let broke_off = if args.serial {
+        run_serial(items, pipeline, &mut write)
+    } else {
+        // The reader is not Send (FFmpeg contexts): reopen it on its own thread.
+        drop(items);
+        run_staged(&input, selection, timeout, stop.clone(), pipeline, &mut write)
+    };
+    let finish_errors: Vec<String> = sinks.iter_mut().filter_map(|s| s.finish().err()).map(|e| e.to_string()).collect();
+    progress.finish();
+
+    let elapsed = started.elapsed();
+    let interrupted = stop.load(Ordering::Relaxed);
+    if !args.quiet || summary.failed > 0 {
+        eprintln!("{}", summary.report(elapsed, args.serial));
     }
-    if let Some(w) = jsonl.as_mut() {
-        w.flush().context("writing JSONL")?;
+    for e in &finish_errors {
+        eprintln!("error: {e}");
     }
-    if !args.quiet || failed > 0 {
-        let mean = if done > 0 { total_ms / done as f64 } else { 0.0 };
-        eprintln!("{done} image(s) processed, {failed} failed, {mean:.1} ms per image");
+    if interrupted {
+        eprintln!("interrupted: outputs closed after {} frame(s)", summary.frames);
     }
-    Ok(if failed > 0 { ExitCode::FAILURE } else { ExitCode::SUCCESS })
+    match broke_off {
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            Ok(ExitCode::FAILURE)
+        }
+        Ok(()) if summary.failed > 0 || !finish_errors.is_empty() => Ok(ExitCode::FAILURE),
+        Ok(()) if interrupted => Ok(ExitCode::from(130)),
+        Ok(()) => Ok(ExitCode::SUCCESS),
+    }
+}
+
+fn open_sinks(args: &RunArgs, info: &SourceInfo) -> Result<Vec<Box<dyn FrameSink>>> {
+    let mut sinks: Vec<Box<dyn FrameSink>> = Vec::new();
+    if let Some(path) = &args.jsonl {
+        sinks.push(Box::new(JsonlSink::create(path)?));
+    }
+    if let Some(path) = &args.mcap {
+        sinks.push(Box::new(McapSink::create(path)?));
+    }
+    if let Some(dir) = &args.save_dir {
+        sinks.push(Box::new(ImageDirSink::create(dir)?));
+    }
+    if let Some(path) = &args.out_video {
+        sinks.push(video_sink(path, info)?);
+    }
+    Ok(sinks)
+}
+
+#[cfg(feature = "video")]
+fn video_sink(path: &std::path::Path, info: &SourceInfo) -> Result<Box<dyn FrameSink>> {
+    // Still images have no rate: one second each.
+    Ok(Box::new(darf_core::sink::VideoSink::create(path, info.fps.unwrap_or(1.0))?))
+}
+
+#[cfg(not(feature = "video"))]
+fn video_sink(path: &std::path::Path, _info: &SourceInfo) -> Result<Box<dyn FrameSink>> {
+    bail!("{}: --out-video needs darf-cli built with the `video` feature", path.display())
+}
+
+/// Finishes one item through both pipeline stages.
+fn through_stages(depth: &mut DepthStage, detect: &mut DetectStage, item: Item, decode_ms: f64) -> Done {
+    match item {
+        Item::Frame { index, timestamp_ms, source, image } => {
+            let outcome = depth
+                .run(&image, &source)
+                .and_then(|d| detect.run(&image, d, index, &source, &FrameOptions::default()))
+                .map(|mut out| {
+                    out.result.timestamp_ms = timestamp_ms;
+                    (image, out)
+                })
+                .map_err(|e| e.to_string());
+            Done { index, timestamp_ms, source, decode_ms, outcome }
+        }
+        Item::Failed(f) => Done::failed(f, decode_ms),
+    }
+}
+
+fn run_serial(items: source::Items, pipeline: Pipeline, write: &mut dyn FnMut(Done) -> Result<()>) -> Result<()> {
+    let (mut depth, mut detect) = pipeline.into_stages();
+    let mut items = items;
+    loop {
+        let t = Instant::now();
+        let Some(item) = items.next() else { return Ok(()) };
+        let decode_ms = t.elapsed().as_secs_f64() * 1e3;
+        write(through_stages(&mut depth, &mut detect, item?, decode_ms))?;
+    }
+}
+
+/// What flows from the depth stage to the detect stage.
+enum Stage2 {
+    Ready { index: u64, timestamp_ms: Option<f64>, source: String, image: RgbImage, depth: FrameDepth, decode_ms: f64 },
+    Done(Done),
+}
+
+fn run_staged(
+    input: &str,
+    selection: Selection,
+    timeout: Duration,
+    stop: Arc<AtomicBool>,
+    pipeline: Pipeline,
+    write: &mut dyn FnMut(Done) -> Result<()>,
+) -> Result<()> {
+    let (mut depth, mut detect) = pipeline.into_stages();
+    let (to_depth, from_reader) = sync_channel::<(Item, f64)>(QUEUE);
+    let (to_detect, from_depth) = sync_channel::<Stage2>(QUEUE);
+    let (to_output, from_detect) = sync_channel::<Done>(QUEUE);
+    let input = input.to_owned();
+
+    thread::scope(|scope| {
+        let reader = scope.spawn(move || read_stage(&input, selection, timeout, stop, to_depth));
+        scope.spawn(move || {
+            for (item, decode_ms) in from_reader {
+                let next = match item {
+                    Item::Frame { index, timestamp_ms, source, image } => match depth.run(&image, &source) {
+                        Ok(d) => Stage2::Ready { index, timestamp_ms, source, image, depth: d, decode_ms },
+                        Err(e) => Stage2::Done(Done { index, timestamp_ms, source, decode_ms, outcome: Err(e.to_string()) }),
+                    },
+                    Item::Failed(f) => Stage2::Done(Done::failed(f, decode_ms)),
+                };
+                if to_detect.send(next).is_err() {
+                    break;
+                }
+            }
+        });
+        scope.spawn(move || {
+            for next in from_depth {
+                let done = match next {
+                    Stage2::Ready { index, timestamp_ms, source, image, depth: d, decode_ms } => {
+                        let outcome = detect
+                            .run(&image, d, index, &source, &FrameOptions::default())
+                            .map(|mut out| {
+                                out.result.timestamp_ms = timestamp_ms;
+                                (image, out)
+                            })
+                            .map_err(|e| e.to_string());
+                        Done { index, timestamp_ms, source, decode_ms, outcome }
+                    }
+                    Stage2::Done(done) => done,
+                };
+                if to_output.send(done).is_err() {
+                    break;
+                }
+            }
+        });
+        // Outputs on this thread: sinks need not be Send, and their errors end the run.
+        let mut result = Ok(());
+        for done in from_detect {
+            if let Err(e) = write(done) {
+                result = Err(e);
+                break;
+            }
+        }
+        // Dropping the receiver (on error) stops the stages upstream.
+        let read = reader.join().unwrap_or_else(|_| Err(anyhow::anyhow!("the reader thread panicked")));
+        result.and(read)
+    })
+}
+
+fn read_stage(input: &str, selection: Selection, timeout: Duration, stop: Arc<AtomicBool>, out: SyncSender<(Item, f64)>) -> Result<()> {
+    let (_, mut items) = source::open(input, selection, timeout, stop)?;
+    loop {
+        let t = Instant::now();
+        let Some(item) = items.next() else { return Ok(()) };
+        let decode_ms = t.elapsed().as_secs_f64() * 1e3;
+        if out.send((item?, decode_ms)).is_err() {
+            return Ok(());
+        }
+    }
+}
+
+/// The progress bar (video) or per-frame lines (images) on standard error.
+struct Progress {
+    bar: Option<tracing::Span>,
+    lines: bool,
+}
+
+impl Progress {
+    fn new(args: &RunArgs, info: &SourceInfo, expected: Option<u64>) -> Self {
+        if args.quiet {
+            return Progress { bar: None, lines: false };
+        }
+        if !info.is_video {
+            return Progress { bar: None, lines: true };
+        }
+        let span = tracing::info_span!("frames");
+        let template = if expected.is_some() {
+            "{spinner} [{elapsed_precise}] {wide_bar} {pos}/{len} frames  {per_sec}  ETA {eta}"
+        } else {
+            "{spinner} [{elapsed_precise}] {pos} frames  {per_sec}"
+        };
+        if let Ok(style) = ProgressStyle::with_template(template) {
+            span.pb_set_style(&style);
+        }
+        if let Some(n) = expected {
+            span.pb_set_length(n);
+        }
+        span.pb_start();
+        Progress { bar: Some(span), lines: false }
+    }
+
+    fn frame(&self, result: Option<&FrameResult>) {
+        if let Some(span) = &self.bar {
+            span.pb_inc(1);
+        } else if let (true, Some(r)) = (self.lines, result) {
+            tracing_indicatif::suspend_tracing_indicatif(|| eprintln!("{}", summary_line(r)));
+        }
+    }
+
+    fn failed(&self, failed: &FailedFrame) {
+        tracing_indicatif::suspend_tracing_indicatif(|| eprintln!("error: frame {} ({}): {}", failed.index, failed.source, failed.error));
+        if let Some(span) = &self.bar {
+            span.pb_inc(1);
+        }
+    }
+
+    fn finish(self) {
+        drop(self.bar);
+    }
 }
 
 /// One line per frame for people: objects with distances, ROI share, time.
@@ -122,14 +396,56 @@ fn summary_line(result: &FrameResult) -> String {
     )
 }
 
-fn save_images(dir: &Path, path: &Path, frame: &image::RgbImage, out: &FrameOutput) -> Result<()> {
-    let stem = path.file_stem().map_or_else(|| "frame".into(), |s| s.to_string_lossy().into_owned());
-    let annotated = annotate::annotate(frame, &out.result);
-    let target = dir.join(format!("{stem}.darf.png"));
-    annotated.save(&target).with_context(|| format!("cannot write {}", target.display()))?;
-    let mut depth = annotate::colourise_depth(&out.depth);
-    annotate::draw_roi(&mut depth, &out.roi.boxes);
-    let target = dir.join(format!("{stem}.depth.png"));
-    depth.save(&target).with_context(|| format!("cannot write {}", target.display()))?;
-    Ok(())
+/// Counts and per-stage times over the run.
+#[derive(Default)]
+struct Summary {
+    frames: u64,
+    failed: u64,
+    decode: Vec<f64>,
+    depth: Vec<f64>,
+    darf: Vec<f64>,
+    detect: Vec<f64>,
+    ranging: Vec<f64>,
+}
+
+impl Summary {
+    fn add(&mut self, done: &Done) {
+        self.decode.push(done.decode_ms);
+        match &done.outcome {
+            Ok((_, out)) => {
+                self.frames += 1;
+                let t = &out.result.timings_ms;
+                self.depth.push(t.depth);
+                self.darf.push(t.darf);
+                self.detect.push(t.detect);
+                self.ranging.push(t.ranging);
+            }
+            Err(_) => self.failed += 1,
+        }
+    }
+
+    fn report(&mut self, elapsed: Duration, serial: bool) -> String {
+        let secs = elapsed.as_secs_f64();
+        let fps = if secs > 0.0 { self.frames as f64 / secs } else { 0.0 };
+        format!(
+            "{} frame(s) processed, {} failed, {:.1} s, {fps:.2} frames/s ({}); median ms: decode {:.1}, depth {:.1}, darf {:.2}, detect {:.1}, ranging {:.2}",
+            self.frames,
+            self.failed,
+            secs,
+            if serial { "serial" } else { "staged" },
+            median(&mut self.decode),
+            median(&mut self.depth),
+            median(&mut self.darf),
+            median(&mut self.detect),
+            median(&mut self.ranging),
+        )
+    }
+}
+
+fn median(values: &mut [f64]) -> f64 {
+    if values.is_empty() {
+        return 0.0;
+    }
+    values.sort_by(f64::total_cmp);
+    values[values.len() / 2]
 }

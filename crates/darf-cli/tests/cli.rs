@@ -126,7 +126,7 @@ fn a_non_image_file_is_refused_clearly() {
     let out = darf(&[path.to_str().unwrap()]);
     let err = stderr(&out);
     assert!(!out.status.success());
-    assert!(err.contains("video.txt") && err.contains("not an image"), "{err}");
+    assert!(err.contains("video.txt") && err.contains("not a video FFmpeg can read"), "{err}");
 }
 
 #[test]

@@ -1,0 +1,282 @@
+//! `darf-cli video.mp4`: every frame, outputs that read back, streams over HTTP, bad input.
+#![cfg(feature = "video")]
+
+use std::io::{BufRead, BufReader, Read, Write};
+use std::net::TcpListener;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+use darf_core::video::{VideoItem, VideoOptions, VideoReader};
+
+fn shared() -> PathBuf {
+    std::env::var_os("DARF_SHARED")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared"))
+}
+
+fn test_video() -> PathBuf {
+    shared().join("data/video/test_video.mp4")
+}
+
+fn darf(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_darf-cli"))
+        .arg("--models")
+        .arg(shared().join("models"))
+        .args(args)
+        .output()
+        .expect("darf-cli runs")
+}
+
+fn stderr(out: &Output) -> String {
+    String::from_utf8_lossy(&out.stderr).into_owned()
+}
+
+fn lines(path: &Path) -> Vec<serde_json::Value> {
+    std::fs::read_to_string(path)
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap_or_else(|e| panic!("not a complete JSON line: {l}: {e}")))
+        .collect()
+}
+
+/// Per channel topic: its schema name and message count, read back with the `mcap` crate.
+fn mcap_channels(path: &Path) -> std::collections::BTreeMap<String, (String, u64)> {
+    let bytes = std::fs::read(path).unwrap();
+    let summary = mcap::Summary::read(&bytes).unwrap().expect("the file has its summary section");
+    let stats = summary.stats.expect("statistics");
+    summary
+        .channels
+        .values()
+        .map(|c| {
+            let schema = c.schema.as_ref().map(|s| s.name.clone()).unwrap_or_default();
+            (c.topic.clone(), (schema, stats.channel_message_counts.get(&c.id).copied().unwrap_or(0)))
+        })
+        .collect()
+}
+
+fn decoded_frames(path: &Path) -> Vec<(u32, u32)> {
+    VideoReader::open(path.to_str().unwrap(), VideoOptions::default())
+        .unwrap()
+        .filter_map(|i| match i {
+            Ok(VideoItem::Frame(f)) => Some(f.image.dimensions()),
+            _ => None,
+        })
+        .collect()
+}
+
+#[test]
+fn test_video_gives_38_results_an_mcap_and_an_annotated_mp4() {
+    let dir = tempfile::tempdir().unwrap();
+    let (jsonl, mcap, mp4) = (dir.path().join("out.jsonl"), dir.path().join("out.mcap"), dir.path().join("out.mp4"));
+    let out = darf(&[
+        test_video().to_str().unwrap(),
+        "--jsonl",
+        jsonl.to_str().unwrap(),
+        "--mcap",
+        mcap.to_str().unwrap(),
+        "--out-video",
+        mp4.to_str().unwrap(),
+    ]);
+    let err = stderr(&out);
+    assert!(out.status.success(), "{err}");
+    assert!(err.contains("38 frame(s) processed, 0 failed"), "{err}");
+
+    let results = lines(&jsonl);
+    assert_eq!(results.len(), 38);
+    for (i, r) in results.iter().enumerate() {
+        assert_eq!(r["frame"].as_u64(), Some(i as u64));
+        let ts = r["timestamp_ms"].as_f64().unwrap();
+        assert!((ts - 40.0 * i as f64).abs() < 1.0, "frame {i} at {ts} ms");
+    }
+    let with_cars = results
+        .iter()
+        .filter(|r| {
+            r["detections"].as_array().unwrap().iter().any(|d| d["class"] == "car" && d["distance_m"].as_f64().is_some_and(|m| m > 0.0))
+        })
+        .count();
+    assert!(with_cars >= 30, "cars with distances in {with_cars} of 38 frames");
+
+    let channels = mcap_channels(&mcap);
+    let expected = [
+        ("/camera/image", "foxglove.CompressedImage"),
+        ("/darf/annotations", "foxglove.ImageAnnotations"),
+        ("/darf/depth", "foxglove.CompressedImage"),
+        ("/darf/detections", "darf.FrameResult"),
+    ];
+    assert_eq!(channels.len(), 4, "{channels:?}");
+    for (topic, schema) in expected {
+        assert_eq!(channels.get(topic), Some(&(schema.to_owned(), 38)), "{topic}: {channels:?}");
+    }
+    // Message times are the frames' timestamps, and images are JPEG.
+    let bytes = std::fs::read(&mcap).unwrap();
+    let mut times = Vec::new();
+    for message in mcap::MessageStream::new(&bytes).unwrap() {
+        let message = message.unwrap();
+        if message.channel.topic == "/camera/image" {
+            times.push(message.log_time);
+            assert_eq!(message.publish_time, message.log_time);
+            let v: serde_json::Value = serde_json::from_slice(&message.data).unwrap();
+            assert_eq!(v["format"], "jpeg");
+            assert_eq!(v["frame_id"], "camera");
+        }
+        if message.channel.topic == "/darf/annotations" {
+            let v: serde_json::Value = serde_json::from_slice(&message.data).unwrap();
+            assert!(v["points"].as_array().unwrap().iter().all(|p| p["type"] == 2 && p["points"].as_array().unwrap().len() == 4));
+        }
+    }
+    assert_eq!(times.len(), 38);
+    assert_eq!(times[1] - times[0], 40_000_000);
+
+    let frames = decoded_frames(&mp4);
+    assert_eq!(frames.len(), 38);
+    assert!(frames.iter().all(|&d| d == (1280, 720)));
+}
+
+#[test]
+fn frame_selection_and_serial_stages_give_the_same_results() {
+    let dir = tempfile::tempdir().unwrap();
+    let (a, b) = (dir.path().join("a.jsonl"), dir.path().join("b.jsonl"));
+    let select = ["--start", "10", "--every", "5", "--max-frames", "3"];
+    let mut args = vec![test_video().to_str().unwrap().to_owned(), "--jsonl".into(), a.to_str().unwrap().into()];
+    args.extend(select.iter().map(|s| s.to_string()));
+    let args: Vec<&str> = args.iter().map(String::as_str).collect();
+    assert!(darf(&args).status.success());
+    let mut serial: Vec<&str> = args.clone();
+    serial[2] = b.to_str().unwrap();
+    serial.push("--serial");
+    let out = darf(&serial);
+    assert!(out.status.success(), "{}", stderr(&out));
+    assert!(stderr(&out).contains("(serial)"));
+    let (staged, serial) = (lines(&a), lines(&b));
+    let frames: Vec<u64> = staged.iter().map(|r| r["frame"].as_u64().unwrap()).collect();
+    assert_eq!(frames, [10, 15, 20]);
+    for (x, y) in staged.iter().zip(&serial) {
+        assert_eq!(x["detections"], y["detections"]);
+    }
+}
+
+/// Serves one file over HTTP (with byte ranges, as FFmpeg asks for them) on a free local port;
+/// after `stall_after` bytes of a response it stops sending but keeps the connection open.
+fn serve(path: PathBuf, stall_after: Option<usize>) -> String {
+    let listener = TcpListener::bind("127.0.0.1:0").unwrap();
+    let url = format!("http://{}/clip.mp4", listener.local_addr().unwrap());
+    std::thread::spawn(move || {
+        let bytes = std::fs::read(path).unwrap();
+        for stream in listener.incoming() {
+            let Ok(mut stream) = stream else { continue };
+            let bytes = bytes.clone();
+            std::thread::spawn(move || {
+                let mut reader = BufReader::new(stream.try_clone().unwrap());
+                let mut start = 0usize;
+                loop {
+                    let mut line = String::new();
+                    if reader.read_line(&mut line).unwrap_or(0) == 0 || line == "\r\n" {
+                        break;
+                    }
+                    if let Some(range) = line.to_ascii_lowercase().strip_prefix("range: bytes=") {
+                        start = range.trim().split('-').next().and_then(|s| s.parse().ok()).unwrap_or(0);
+                    }
+                }
+                let start = start.min(bytes.len());
+                let body = &bytes[start..];
+                let status = if start > 0 { "206 Partial Content" } else { "200 OK" };
+                let header = format!(
+                    "HTTP/1.1 {status}\r\nContent-Type: video/mp4\r\nAccept-Ranges: bytes\r\nContent-Length: {}\r\nContent-Range: bytes {start}-{}/{}\r\nConnection: close\r\n\r\n",
+                    body.len(),
+                    bytes.len().saturating_sub(1),
+                    bytes.len()
+                );
+                let _ = stream.write_all(header.as_bytes());
+                match stall_after {
+                    Some(n) => {
+                        let _ = stream.write_all(&body[..n.min(body.len())]);
+                        let _ = stream.flush();
+                        std::thread::sleep(std::time::Duration::from_secs(60));
+                    }
+                    None => {
+                        let _ = stream.write_all(body);
+                    }
+                }
+                let mut rest = Vec::new();
+                let _ = reader.read_to_end(&mut rest);
+            });
+        }
+    });
+    url
+}
+
+#[test]
+fn a_stream_url_gives_the_same_38_results() {
+    let dir = tempfile::tempdir().unwrap();
+    let (file, http) = (dir.path().join("file.jsonl"), dir.path().join("http.jsonl"));
+    assert!(darf(&[test_video().to_str().unwrap(), "--jsonl", file.to_str().unwrap(), "-q"]).status.success());
+    let url = serve(test_video(), None);
+    let out = darf(&[&url, "--jsonl", http.to_str().unwrap(), "-q"]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let (a, b) = (lines(&file), lines(&http));
+    assert_eq!(b.len(), 38);
+    for (x, y) in a.iter().zip(&b) {
+        assert_eq!((&x["frame"], &x["timestamp_ms"], &x["detections"]), (&y["frame"], &y["timestamp_ms"], &y["detections"]));
+    }
+    assert_eq!(b[0]["source"], url.as_str());
+}
+
+#[test]
+fn a_stream_that_stops_sending_times_out_with_closed_outputs() {
+    let dir = tempfile::tempdir().unwrap();
+    let (jsonl, mcap) = (dir.path().join("out.jsonl"), dir.path().join("out.mcap"));
+    let bytes = std::fs::metadata(test_video()).unwrap().len() as usize;
+    let url = serve(test_video(), Some(bytes / 2));
+    let started = std::time::Instant::now();
+    let out = darf(&[&url, "--jsonl", jsonl.to_str().unwrap(), "--mcap", mcap.to_str().unwrap(), "--timeout", "3", "-q"]);
+    let err = stderr(&out);
+    assert!(!out.status.success());
+    assert!(started.elapsed().as_secs() < 40, "took {:?}", started.elapsed());
+    assert!(err.contains("no data for 3 s") || err.contains("no answer within 3 s"), "{err}");
+    let results = lines(&jsonl);
+    assert!(results.len() < 38);
+    let channels = mcap_channels(&mcap);
+    assert_eq!(channels["/darf/detections"].1 as usize, results.len());
+}
+
+#[test]
+fn a_truncated_video_keeps_what_was_processed_valid() {
+    let dir = tempfile::tempdir().unwrap();
+    let bytes = std::fs::read(test_video()).unwrap();
+    let half = dir.path().join("half.mp4");
+    std::fs::write(&half, &bytes[..bytes.len() / 2]).unwrap();
+    let (jsonl, mcap, mp4) = (dir.path().join("out.jsonl"), dir.path().join("out.mcap"), dir.path().join("out.mp4"));
+    let out = darf(&[
+        half.to_str().unwrap(),
+        "--jsonl",
+        jsonl.to_str().unwrap(),
+        "--mcap",
+        mcap.to_str().unwrap(),
+        "--out-video",
+        mp4.to_str().unwrap(),
+        "-q",
+    ]);
+    let err = stderr(&out);
+    assert!(!out.status.success(), "{err}");
+    assert!(err.contains("half.mp4") && err.contains("cut off"), "{err}");
+    let results = lines(&jsonl);
+    let ok = results.iter().filter(|r| r.get("error").is_none()).count();
+    assert!(ok >= 5 && results.len() < 38, "{ok} results of {}", results.len());
+    // Every output is complete up to the break: the MCAP has its summary, the MP4 its index.
+    let channels = mcap_channels(&mcap);
+    assert_eq!(channels["/camera/image"].1 as usize, ok, "{channels:?}");
+    assert_eq!(channels["/darf/detections"].1 as usize, results.len(), "{channels:?}");
+    assert_eq!(decoded_frames(&mp4).len(), ok);
+}
+
+#[test]
+fn a_text_file_named_mp4_is_refused_at_once() {
+    let dir = tempfile::tempdir().unwrap();
+    let fake = dir.path().join("clip.mp4");
+    std::fs::write(&fake, "not a video at all\n".repeat(100)).unwrap();
+    let out = darf(&[fake.to_str().unwrap()]);
+    let err = stderr(&out);
+    assert!(!out.status.success());
+    assert!(err.contains("clip.mp4") && err.contains("not a video"), "{err}");
+    assert!(!err.contains("panicked"), "{err}");
+}
