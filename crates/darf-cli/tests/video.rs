@@ -280,3 +280,34 @@ fn a_text_file_named_mp4_is_refused_at_once() {
     assert!(err.contains("clip.mp4") && err.contains("not a video"), "{err}");
     assert!(!err.contains("panicked"), "{err}");
 }
+
+#[test]
+fn ctrl_c_stops_cleanly_with_outputs_closed() {
+    let dir = tempfile::tempdir().unwrap();
+    let (jsonl, mcap, mp4) = (dir.path().join("out.jsonl"), dir.path().join("out.mcap"), dir.path().join("out.mp4"));
+    let clip = shared().join("data/video/solidWhiteRight.mp4");
+    let child = Command::new(env!("CARGO_BIN_EXE_darf-cli"))
+        .arg("--models")
+        .arg(shared().join("models"))
+        .arg(&clip)
+        .args(["--jsonl", jsonl.to_str().unwrap(), "--mcap", mcap.to_str().unwrap(), "--out-video", mp4.to_str().unwrap()])
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(120);
+    while std::fs::read_to_string(&jsonl).map_or(0, |t| t.lines().count()) < 3 {
+        assert!(std::time::Instant::now() < deadline, "no results within 120 s");
+        std::thread::sleep(std::time::Duration::from_millis(100));
+    }
+    let status = Command::new("kill").args(["-INT", &child.id().to_string()]).status().unwrap();
+    assert!(status.success());
+    let out = child.wait_with_output().unwrap();
+    let err = stderr(&out);
+    assert_eq!(out.status.code(), Some(130), "{err}");
+    assert!(err.contains("interrupted: outputs closed"), "{err}");
+    let results = lines(&jsonl);
+    assert!(results.len() >= 3 && results.len() < 221, "{} results", results.len());
+    let channels = mcap_channels(&mcap);
+    assert_eq!(channels["/darf/detections"].1 as usize, results.len());
+    assert_eq!(decoded_frames(&mp4).len(), results.len());
+}
