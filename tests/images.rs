@@ -62,7 +62,7 @@ fn kitti_000003_car_at_its_distance() {
         .expect("a car");
     assert!(car.bbox.iou(&label.bbox) >= 0.5, "{car:?} vs {label:?}");
     let d = car.distance_m.unwrap();
-    assert!((10.0..=17.0).contains(&d), "car at {d} m, label {} m", label.z);
+    assert!((10.0..=17.0).contains(&d), "car at {d} m, label {} m", label.z());
     assert_eq!(result.ranging.method, "depth-metric");
 }
 
@@ -111,12 +111,12 @@ fn kitti_cars_detected_and_ranged() {
             }
         }
         for (l, d) in &matched {
-            if l.z <= 40.0 {
-                errors.push((stem.clone(), l.z, d.distance_m.expect("every matched car has a distance")));
+            if l.z() <= 40.0 {
+                errors.push((stem.clone(), l.z(), d.distance_m.expect("every matched car has a distance")));
             }
         }
         // The nearest labelled object lies inside the ROI.
-        if let Some(nearest) = labels.iter().min_by(|a, b| a.z.total_cmp(&b.z)) {
+        if let Some(nearest) = labels.iter().min_by(|a, b| a.z().total_cmp(&b.z())) {
             let (cx, cy) = nearest.bbox.centre();
             if !out.roi.contains(cx, cy) {
                 roi_misses.push((stem.clone(), nearest.clone()));
@@ -136,7 +136,7 @@ fn kitti_cars_detected_and_ranged() {
     );
     assert!(recall >= 0.85, "recall {recall}");
     assert!(errors.len() >= 60, "{} matched cars", errors.len());
-    assert!(median <= 0.30, "median relative error {median}");
+    assert!(median <= 0.10, "median relative error {median}");
     assert!(worst < 2.0, "an object is off by a factor {worst}: {errors:?}");
     assert!(roi_misses.is_empty(), "nearest labelled object outside the ROI: {roi_misses:?}");
 }

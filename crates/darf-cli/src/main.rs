@@ -1,5 +1,7 @@
 //! `darf-cli`: depth-aware detection and ranging from the command line.
 
+mod calibrate;
+mod eval;
 mod options;
 mod run;
 mod source;
@@ -15,10 +17,20 @@ use tracing_subscriber::Layer;
 /// Detect objects and their distances in metres, running the detector only on the near
 /// region the depth map shows (DARF).
 #[derive(Debug, Parser)]
-#[command(name = "darf-cli", version, about)]
+#[command(name = "darf-cli", version, about, args_conflicts_with_subcommands = true)]
 struct Cli {
+    #[command(subcommand)]
+    command: Option<Command>,
     #[command(flatten)]
     run: run::RunArgs,
+}
+
+#[derive(Debug, clap::Subcommand)]
+enum Command {
+    /// Fit the five distance models to samples (or collect samples from labelled frames).
+    Calibrate(calibrate::Args),
+    /// Measure distance accuracy against ground truth.
+    Eval(eval::Args),
 }
 
 fn main() -> ExitCode {
@@ -35,7 +47,12 @@ fn main() -> ExitCode {
         .with(indicatif)
         .init();
     let cli = Cli::parse();
-    match run::run(cli.run) {
+    let outcome = match cli.command {
+        Some(Command::Calibrate(args)) => calibrate::run(args),
+        Some(Command::Eval(args)) => eval::run(args),
+        None => run::run(cli.run),
+    };
+    match outcome {
         Ok(code) => code,
         Err(e) => {
             eprintln!("error: {e:#}");

@@ -4,7 +4,9 @@ use std::path::PathBuf;
 
 use anyhow::Result;
 use clap::Args;
+use darf_core::camera::CameraConfig;
 use darf_core::depth::DepthPreset;
+use darf_core::ranging::RangingMethod;
 use darf_core::Config;
 
 /// Where the models are and how the pipeline is configured.
@@ -37,6 +39,23 @@ pub struct ModelArgs {
     /// Minimum detection confidence.
     #[arg(long, value_name = "P")]
     pub conf: Option<f32>,
+
+    /// Ranging method: auto, thesis, calibrated, depth-metric, ground-plane, fused.
+    #[arg(long, value_name = "METHOD")]
+    pub ranging: Option<RangingMethod>,
+
+    /// Calibration file from `darf-cli calibrate`; selects the `calibrated` method unless
+    /// --ranging names another.
+    #[arg(long, value_name = "FILE")]
+    pub calibration: Option<PathBuf>,
+
+    /// Camera intrinsics from a KITTI calibration file's P2 (for ground-plane and fused ranging).
+    #[arg(long, value_name = "FILE")]
+    pub kitti_calib: Option<PathBuf>,
+
+    /// Camera height above the road in metres (with --kitti-calib or the configured camera).
+    #[arg(long, value_name = "M")]
+    pub camera_height: Option<f64>,
 
     /// ONNX Runtime intra-op threads (0: one per core).
     #[arg(long, value_name = "N")]
@@ -71,6 +90,21 @@ impl ModelArgs {
         }
         if let Some(threads) = self.threads {
             config.runtime.intra_threads = threads;
+        }
+        if let Some(path) = &self.calibration {
+            config.ranging.calibration = Some(path.clone());
+            config.ranging.method = RangingMethod::Calibrated;
+        }
+        if let Some(method) = self.ranging {
+            config.ranging.method = method;
+        }
+        if let Some(path) = &self.kitti_calib {
+            let camera = config.camera.get_or_insert_with(CameraConfig::default);
+            camera.kitti_calib = Some(path.clone());
+            (camera.fx, camera.fy, camera.cx, camera.cy) = (None, None, None, None);
+        }
+        if let Some(height) = self.camera_height {
+            config.camera.get_or_insert_with(CameraConfig::default).height_m = height;
         }
         config.validate()?;
         Ok(config)

@@ -96,7 +96,13 @@ impl Done {
 }
 
 pub fn run(args: RunArgs) -> Result<ExitCode> {
-    let config = args.models.config()?;
+    let mut config = args.models.config()?;
+    if !args.serial && config.runtime.intra_threads == 0 {
+        // The depth and detect stages run at the same time: half the cores each, rather than
+        // two thread pools contending for every core.
+        let cores = thread::available_parallelism().map_or(2, |n| n.get());
+        config.runtime.intra_threads = (cores / 2).max(1);
+    }
     if args.print_config {
         print!("{}", config.to_toml());
         return Ok(ExitCode::SUCCESS);
@@ -187,6 +193,11 @@ pub fn run(args: RunArgs) -> Result<ExitCode> {
 }
 
 fn open_sinks(args: &RunArgs, info: &SourceInfo) -> Result<Vec<Box<dyn FrameSink>>> {
+    // Output files may name folders that do not exist yet.
+    let files = [args.jsonl.as_deref().filter(|p| *p != "-").map(PathBuf::from), args.mcap.clone(), args.out_video.clone()];
+    for parent in files.iter().flatten().filter_map(|p| p.parent()).filter(|p| !p.as_os_str().is_empty()) {
+        std::fs::create_dir_all(parent).with_context(|| format!("cannot create {}", parent.display()))?;
+    }
     let mut sinks: Vec<Box<dyn FrameSink>> = Vec::new();
     if let Some(path) = &args.jsonl {
         sinks.push(Box::new(JsonlSink::create(path)?));

@@ -1,37 +1,14 @@
 //! `darf-cli` as a user runs it: real models, real frames, and bad input.
 
+mod common;
+
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
-fn shared() -> PathBuf {
-    std::env::var_os("DARF_SHARED")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared"))
-}
+use common::{darf, jsonl, shared, stderr};
 
 fn kitti(stem: &str) -> PathBuf {
     shared().join("data/kitti/image_2").join(format!("{stem}.png"))
-}
-
-fn darf(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_darf-cli"))
-        .arg("--models")
-        .arg(shared().join("models"))
-        .args(args)
-        .output()
-        .expect("darf-cli runs")
-}
-
-fn stderr(out: &Output) -> String {
-    String::from_utf8_lossy(&out.stderr).into_owned()
-}
-
-fn jsonl(path: &Path) -> Vec<serde_json::Value> {
-    std::fs::read_to_string(path)
-        .unwrap()
-        .lines()
-        .map(|l| serde_json::from_str(l).unwrap_or_else(|e| panic!("not JSON: {l}: {e}")))
-        .collect()
 }
 
 fn schema() -> jsonschema::Validator {
@@ -188,4 +165,143 @@ fn no_darf_runs_the_full_frame() {
     assert!(out.status.success(), "{}", stderr(&out));
     let r: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(r["roi"]["fraction"], 1.0);
+}
+
+fn kitti_dir() -> PathBuf {
+    shared().join("data/kitti")
+}
+
+/// A subcommand (`calibrate`, `eval kitti`) with the shared models.
+fn darf_sub(command: &[&str], args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_darf-cli"))
+        .args(command)
+        .arg("--models")
+        .arg(shared().join("models"))
+        .args(args)
+        .output()
+        .expect("darf-cli runs")
+}
+
+/// Samples on the thesis's polynomial at 2–5 m, with a little deterministic spread.
+fn thesis_like_samples(path: &Path) {
+    let mut text = String::from("relative_depth,distance_m,class\n");
+    for (i, x) in (0..40).map(|i| (i, 0.3 + 0.5 * i as f64 / 39.0)) {
+        let d = 11.68 * x * x - 18.80 * x + 9.43;
+        let wobble = if i % 2 == 0 { 1.02 } else { 0.98 };
+        text.push_str(&format!("{x:.4},{:.3},person\n", d * wobble));
+    }
+    std::fs::write(path, text).unwrap();
+}
+
+#[test]
+fn calibrate_fits_all_five_and_its_file_drives_the_calibrated_method() {
+    let dir = tempfile::tempdir().unwrap();
+    let samples = dir.path().join("samples.csv");
+    thesis_like_samples(&samples);
+    let cal = dir.path().join("cal.toml");
+    let out = darf_sub(&["calibrate"], &[samples.to_str().unwrap(), "-o", cal.to_str().unwrap()]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let table = String::from_utf8(out.stdout).unwrap();
+    for model in ["linear", "polynomial", "exponential", "logarithmic", "power"] {
+        assert!(table.lines().any(|l| l.starts_with(model)), "{model} missing:\n{table}");
+    }
+    let best = table.lines().find(|l| l.contains("← best")).expect("a best model");
+    assert!(best.starts_with("polynomial"), "samples from the polynomial: {table}");
+    let calibration = darf_core::calibrate::Calibration::from_file(&cal).unwrap();
+    assert_eq!(calibration.model, darf_core::ranging::DistanceModel::Polynomial);
+    assert!((calibration.coefficients[0] - 11.68).abs() < 1.0, "{:?}", calibration.coefficients);
+    assert_eq!(calibration.fits.len(), 5);
+
+    let out = darf(&[kitti("000003").to_str().unwrap(), "--calibration", cal.to_str().unwrap(), "--jsonl", "-", "-q"]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let r: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert!(schema().is_valid(&r), "{r}");
+    assert_eq!((r["ranging"]["method"].as_str(), r["ranging"]["model"].as_str()), (Some("calibrated"), Some("polynomial")));
+}
+
+#[test]
+fn calibrate_names_the_bad_line() {
+    let dir = tempfile::tempdir().unwrap();
+    let samples = dir.path().join("s.csv");
+    std::fs::write(&samples, "relative_depth,distance_m\n0.5,3.0\n0.4,n/a\n").unwrap();
+    let out = darf_sub(&["calibrate"], &[samples.to_str().unwrap()]);
+    let err = stderr(&out);
+    assert!(!out.status.success());
+    assert!(err.contains("s.csv:3:") && err.contains("`n/a`"), "{err}");
+    std::fs::write(&samples, "relative_depth,distance_m\n0.5,3.0\n0.4,4.0\n").unwrap();
+    let out = darf_sub(&["calibrate"], &[samples.to_str().unwrap()]);
+    let err = stderr(&out);
+    assert!(!out.status.success());
+    assert!(err.contains("s.csv:3:") && err.contains("polynomial model needs at least 3"), "{err}");
+    let out = darf(&["--calibration", dir.path().join("missing.toml").to_str().unwrap(), kitti("000003").to_str().unwrap()]);
+    assert!(!out.status.success() && stderr(&out).contains("missing.toml"), "{}", stderr(&out));
+}
+
+#[test]
+fn eval_kitti_json_has_the_documented_shape() {
+    let out = darf_sub(&["eval", "kitti"], &[kitti_dir().to_str().unwrap(), "--json", "--max-frames", "4", "-q"]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let mut keys: Vec<&str> = v.as_object().unwrap().keys().map(String::as_str).collect();
+    keys.sort();
+    assert_eq!(keys, ["default_method", "detection_recall", "methods", "n_frames", "roi_recall"]);
+    assert_eq!(v["n_frames"], 4);
+    assert_eq!(v["default_method"], "fused");
+    for name in ["thesis", "depth-metric", "ground-plane", "fused", "fused/box-blend"] {
+        let m = &v["methods"][name];
+        for key in ["n", "abs_rel_median", "abs_rel_mean", "rmse_m", "delta_1_25"] {
+            assert!(m.get(key).is_some(), "{name}.{key} missing: {m}");
+        }
+        let bins: Vec<&str> = m["bins"].as_object().unwrap().keys().map(String::as_str).collect();
+        assert_eq!(bins.len(), 4, "{bins:?}");
+        assert!(m["n"].as_u64().unwrap() >= 3, "{name}: {m}");
+    }
+    assert_eq!(v["methods"]["fused"]["n"], v["methods"]["thesis"]["n"], "the same objects for every method");
+    assert!(v["methods"].get("calibrated").is_none(), "no calibration file, no calibrated method");
+    let recall = v["detection_recall"].as_f64().unwrap();
+    assert!(recall > 0.3 && recall <= 1.0, "{recall}");
+}
+
+#[test]
+fn collect_writes_samples_from_labelled_frames() {
+    let dir = tempfile::tempdir().unwrap();
+    for sub in ["image_2", "label_2", "calib"] {
+        std::fs::create_dir(dir.path().join(sub)).unwrap();
+    }
+    for stem in ["000003", "000010", "006291"] {
+        std::fs::copy(kitti(stem), dir.path().join(format!("image_2/{stem}.png"))).unwrap();
+        for sub in ["label_2", "calib"] {
+            std::fs::copy(kitti_dir().join(format!("{sub}/{stem}.txt")), dir.path().join(format!("{sub}/{stem}.txt"))).unwrap();
+        }
+    }
+    let csv = dir.path().join("samples.csv");
+    let out = darf_sub(&["calibrate"], &["--collect", dir.path().to_str().unwrap(), "-o", csv.to_str().unwrap()]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let samples = darf_core::calibrate::read_samples(&csv).unwrap();
+    assert!(samples.len() >= 8, "{} samples", samples.len());
+    // 000003's one car is among them, at its label's distance.
+    assert!(samples.iter().any(|s| s.class.as_deref() == Some("Car") && s.distance_m == 13.22), "{samples:?}");
+    assert!(samples.iter().all(|s| s.relative_depth > 0.0 && s.relative_depth <= 1.0));
+
+    // A frame without its label is refused by name.
+    std::fs::remove_file(dir.path().join("label_2/000010.txt")).unwrap();
+    let out = darf_sub(&["calibrate"], &["--collect", dir.path().to_str().unwrap()]);
+    assert!(!out.status.success() && stderr(&out).contains("000010.txt"), "{}", stderr(&out));
+}
+
+#[test]
+fn fused_ranging_from_a_kitti_calib_file() {
+    let calib = kitti_dir().join("calib/000003.txt");
+    let out = darf(&[kitti("000003").to_str().unwrap(), "--kitti-calib", calib.to_str().unwrap(), "--jsonl", "-", "-q"]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let r: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert!(schema().is_valid(&r), "{r}");
+    assert_eq!(r["ranging"]["method"], "fused", "a camera makes fused the default");
+    assert_eq!(r["ranging"]["road_fit"]["reliable"], true);
+    let car = r["detections"].as_array().unwrap().iter().find(|d| d["class"] == "car").expect("a car");
+    let d = car["distance_m"].as_f64().unwrap();
+    assert!((d - 13.22).abs() / 13.22 < 0.1, "car at {d} m, label 13.22 m");
+
+    let out = darf(&[kitti("000003").to_str().unwrap(), "--ranging", "ground-plane"]);
+    assert!(!out.status.success() && stderr(&out).contains("camera"), "{}", stderr(&out));
 }

@@ -1,42 +1,18 @@
 //! `darf-cli video.mp4`: every frame, outputs that read back, streams over HTTP, bad input.
 #![cfg(feature = "video")]
 
+mod common;
+
 use std::io::{BufRead, BufReader, Read, Write};
 use std::net::TcpListener;
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+use std::process::Command;
 
+use common::{darf, jsonl as lines, shared, stderr};
 use darf_core::video::{VideoItem, VideoOptions, VideoReader};
-
-fn shared() -> PathBuf {
-    std::env::var_os("DARF_SHARED")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared"))
-}
 
 fn test_video() -> PathBuf {
     shared().join("data/video/test_video.mp4")
-}
-
-fn darf(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_darf-cli"))
-        .arg("--models")
-        .arg(shared().join("models"))
-        .args(args)
-        .output()
-        .expect("darf-cli runs")
-}
-
-fn stderr(out: &Output) -> String {
-    String::from_utf8_lossy(&out.stderr).into_owned()
-}
-
-fn lines(path: &Path) -> Vec<serde_json::Value> {
-    std::fs::read_to_string(path)
-        .unwrap()
-        .lines()
-        .map(|l| serde_json::from_str(l).unwrap_or_else(|e| panic!("not a complete JSON line: {l}: {e}")))
-        .collect()
 }
 
 /// Per channel topic: its schema name and message count, read back with the `mcap` crate.

@@ -18,6 +18,7 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
+use crate::camera::CameraConfig;
 use crate::darf::DarfConfig;
 use crate::depth::DepthPreset;
 use crate::detect::{DetectorFormat, Thresholds};
@@ -36,6 +37,9 @@ pub struct Config {
     pub detector: DetectorConfig,
     pub darf: DarfConfig,
     pub ranging: RangingConfig,
+    /// The camera's intrinsics and mounting, for the `ground-plane` and `fused` ranging methods.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub camera: Option<CameraConfig>,
 }
 
 impl Default for Config {
@@ -47,6 +51,7 @@ impl Default for Config {
             detector: DetectorConfig::default(),
             darf: DarfConfig::default(),
             ranging: RangingConfig::default(),
+            camera: None,
         }
     }
 }
@@ -109,7 +114,7 @@ impl Config {
 
     /// Reads a TOML file.
     pub fn from_file(path: &Path) -> Result<Self> {
-        let text = std::fs::read_to_string(path).map_err(|source| Error::Io { path: path.to_owned(), source })?;
+        let text = std::fs::read_to_string(path).map_err(|source| Error::Io { path: path.to_owned(), error: source })?;
         Config::from_toml_str(&text).map_err(|e| Error::Config(format!("{}: {e}", path.display())))
     }
 
@@ -179,6 +184,15 @@ impl Config {
         if f.near_range_m <= 0.0 {
             return err(format!("darf.near_range_m must be positive, got {}", f.near_range_m));
         }
+        if let Some(c) = &self.camera {
+            if c.height_m.is_nan() || c.height_m <= 0.0 {
+                return err(format!("camera.height_m must be positive, got {}", c.height_m));
+            }
+        }
+        let r = &self.ranging.road_fit;
+        if !(r.inlier_tolerance > 0.0 && r.min_ground_m > 0.0 && r.max_ground_m > r.min_ground_m && r.step_px > 0) {
+            return err("ranging.road_fit: inlier_tolerance, min_ground_m and step_px must be positive, max_ground_m above min_ground_m".into());
+        }
         Ok(())
     }
 }
@@ -191,6 +205,21 @@ mod tests {
     fn round_trips_through_toml() {
         let config = Config::default();
         assert_eq!(Config::from_toml_str(&config.to_toml()).unwrap(), config);
+    }
+
+    #[test]
+    fn camera_and_ranging_method_from_toml() {
+        let config = Config::from_toml_str(
+            "[ranging]\nmethod = \"ground-plane\"\n[camera]\nfx = 700.0\nfy = 700.0\ncx = 600.0\ncy = 180.0\nheight_m = 1.5\npitch_deg = 1.0\n",
+        )
+        .unwrap();
+        assert_eq!(config.ranging.method, crate::ranging::RangingMethod::GroundPlane);
+        let camera = config.camera.as_ref().unwrap().resolve().unwrap();
+        assert_eq!((camera.fy, camera.height_m), (700.0, 1.5));
+        assert!((camera.pitch - 1f64.to_radians()).abs() < 1e-12);
+        assert_eq!(Config::from_toml_str(&config.to_toml()).unwrap(), config);
+        assert!(Config::from_toml_str("[camera]\nheight_m = -1.0").is_err());
+        assert!(Config::from_toml_str("[ranging]\nmethod = \"sonar\"").is_err());
     }
 
     #[test]

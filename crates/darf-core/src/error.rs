@@ -38,12 +38,8 @@ pub enum Error {
     Parse { path: PathBuf, line: usize, detail: String },
 
     /// A file could not be read or written.
-    #[error("{path}: {source}")]
-    Io {
-        path: PathBuf,
-        #[source]
-        source: std::io::Error,
-    },
+    #[error("{path}: {error}")]
+    Io { path: PathBuf, error: std::io::Error },
 }
 
 /// Result alias for darf-core.

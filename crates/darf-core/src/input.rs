@@ -11,11 +11,11 @@ pub const IMAGE_EXTENSIONS: [&str; 4] = ["png", "jpg", "jpeg", "bmp"];
 
 /// The image files of `path`: the file itself, or a folder's image files sorted by name.
 pub fn list_images(path: &Path) -> Result<Vec<PathBuf>> {
-    let meta = std::fs::metadata(path).map_err(|source| Error::Io { path: path.to_owned(), source })?;
+    let meta = std::fs::metadata(path).map_err(|source| Error::Io { path: path.to_owned(), error: source })?;
     if meta.is_file() {
         return Ok(vec![path.to_owned()]);
     }
-    let entries = std::fs::read_dir(path).map_err(|source| Error::Io { path: path.to_owned(), source })?;
+    let entries = std::fs::read_dir(path).map_err(|source| Error::Io { path: path.to_owned(), error: source })?;
     let mut files: Vec<PathBuf> = entries
         .filter_map(|e| e.ok().map(|e| e.path()))
         .filter(|p| p.is_file() && has_image_extension(p))

@@ -23,25 +23,30 @@
 //! ```
 
 pub mod annotate;
+pub mod calibrate;
+pub mod camera;
 pub mod config;
 pub mod darf;
 pub mod depth;
 pub mod detect;
 pub mod error;
+pub mod eval;
 pub mod geometry;
 pub mod input;
+pub mod kitti;
 pub mod output;
 pub mod pipeline;
 pub mod preprocess;
 pub mod ranging;
+pub mod roadscale;
 pub mod roi;
 pub mod runtime;
+pub mod sink;
 #[cfg(feature = "video")]
 pub mod video;
 
 pub use config::Config;
 pub use error::{Error, Result};
-pub mod sink;
 pub use geometry::BBox;
 pub use output::FrameResult;
 pub use pipeline::{DepthStage, DetectStage, FrameDepth, FrameOptions, FrameOutput, Pipeline};

@@ -7,6 +7,7 @@ use std::time::{Duration, Instant};
 
 use image::RgbImage;
 
+use crate::camera::Camera;
 use crate::config::Config;
 use crate::darf::{DarfFilter, Roi};
 use crate::depth::{DepthEstimator, DepthMap};
@@ -80,6 +81,16 @@ impl DetectStage {
         self.detector.as_mut()
     }
 
+    /// Sets the camera ranging uses from the next frame on (a per-frame calibration, as in KITTI).
+    pub fn set_camera(&mut self, camera: Option<Camera>) -> Result<()> {
+        self.ranger.set_camera(camera)
+    }
+
+    /// The ranging in use.
+    pub fn ranger(&self) -> &Ranger {
+        &self.ranger
+    }
+
     /// Finishes one frame given its depth.
     pub fn run(
         &mut self,
@@ -116,11 +127,12 @@ impl DetectStage {
         };
         let t_detect = start.elapsed();
 
-        let nearness = depth.nearness();
+        let objects: Vec<(&str, crate::geometry::BBox)> = detections.iter().map(|d| (d.class.as_str(), d.bbox)).collect();
+        let ranging = self.ranger.range_frame(&depth, &objects);
         let detections = detections
             .into_iter()
-            .map(|d| {
-                let range = self.ranger.range(&depth, &nearness, &d.bbox);
+            .zip(ranging.ranges)
+            .map(|(d, range)| {
                 RangedDetection {
                     class_id: d.class_id,
                     class: d.class,
@@ -137,11 +149,12 @@ impl DetectStage {
         let result = FrameResult {
             frame: index,
             source: source.to_owned(),
+            timestamp_ms: None,
             width: frame.width(),
             height: frame.height(),
             roi: RoiSummary { boxes: roi.boxes.clone(), fraction: roi.fraction },
             detections,
-            ranging: self.ranger.info(),
+            ranging: ranging.info,
             timings_ms: Timings {
                 depth: ms(t_depth),
                 darf: ms(t_darf),
@@ -149,7 +162,6 @@ impl DetectStage {
                 ranging: ms(t_all - t_detect),
                 total: ms(t_depth + t_all),
             },
-            timestamp_ms: None,
         };
         Ok(FrameOutput { result, depth, roi })
     }
@@ -172,7 +184,8 @@ impl Pipeline {
 
     /// Builds a pipeline around already loaded stages (a custom depth net or detector).
     pub fn from_parts(config: &Config, depth: Box<dyn DepthEstimator>, detector: Box<dyn Detector>) -> Result<Self> {
-        let ranger = Ranger::new(&config.ranging, depth.kind())?;
+        let camera = config.camera.as_ref().map(|c| c.resolve()).transpose()?;
+        let ranger = Ranger::new(&config.ranging, camera, depth.kind())?;
         if config.darf.enabled && !detector.input_shape().is_dynamic() {
             tracing::warn!(
                 detector = detector.name(),
@@ -187,6 +200,15 @@ impl Pipeline {
 
     pub fn config(&self) -> &Config {
         &self.detect.config
+    }
+
+    /// Sets the camera ranging uses from the next frame on.
+    pub fn set_camera(&mut self, camera: Option<Camera>) -> Result<()> {
+        self.detect.set_camera(camera)
+    }
+
+    pub fn ranger(&self) -> &Ranger {
+        self.detect.ranger()
     }
 
     pub fn detector(&mut self) -> &mut dyn Detector {

@@ -1,12 +1,16 @@
 //! From a detection and the depth map to a distance in metres (SPEC §2.4, §2.5).
 
+use std::path::PathBuf;
 use std::str::FromStr;
 
 use serde::{Deserialize, Serialize};
 
+use crate::calibrate::Calibration;
+use crate::camera::Camera;
 use crate::depth::{DepthKind, DepthMap};
 use crate::error::{Error, Result};
 use crate::geometry::BBox;
+use crate::roadscale::{fit_road_scale, RoadFit, RoadFitConfig};
 
 /// The thesis's five regressions from relative depth `x` to metres.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -84,13 +88,81 @@ impl FromStr for DistanceModel {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
 #[serde(rename_all = "kebab-case")]
 pub enum RangingMethod {
-    /// `depth-metric` when the depth net gives metres, else `thesis`.
+    /// `fused` when a camera is configured; otherwise `depth-metric` for metric nets, else `thesis`.
     #[default]
     Auto,
-    /// Relative depth (§2.4) through the chosen distance model (§2.5).
+    /// Relative depth (§2.4) through the chosen distance model with the thesis's coefficients (§2.5).
     Thesis,
+    /// Relative depth (§2.4) through the model and coefficients of a calibration file.
+    Calibrated,
     /// The depth net's metres, read from the object's own pixels.
     DepthMetric,
+    /// Geometry only: the road's depth at the bottom edge of the box (needs a camera).
+    GroundPlane,
+    /// The depth map put in metres by its per-frame fit to the road plane (needs a camera).
+    Fused,
+}
+
+impl RangingMethod {
+    /// Every method that names one way of ranging (all but `auto`).
+    pub const CONCRETE: [RangingMethod; 5] = [
+        RangingMethod::Thesis,
+        RangingMethod::Calibrated,
+        RangingMethod::DepthMetric,
+        RangingMethod::GroundPlane,
+        RangingMethod::Fused,
+    ];
+
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            RangingMethod::Auto => "auto",
+            RangingMethod::Thesis => "thesis",
+            RangingMethod::Calibrated => "calibrated",
+            RangingMethod::DepthMetric => "depth-metric",
+            RangingMethod::GroundPlane => "ground-plane",
+            RangingMethod::Fused => "fused",
+        }
+    }
+}
+
+impl std::fmt::Display for RangingMethod {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+impl FromStr for RangingMethod {
+    type Err = Error;
+    fn from_str(s: &str) -> Result<Self> {
+        std::iter::once(RangingMethod::Auto).chain(RangingMethod::CONCRETE).find(|m| m.as_str() == s).ok_or_else(|| {
+            Error::Config(format!(
+                "unknown ranging method `{s}` (known: auto, thesis, calibrated, depth-metric, ground-plane, fused)"
+            ))
+        })
+    }
+}
+
+/// Which of an object's depth values make its distance, for the methods that read the depth map.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum ObjectStatistic {
+    /// The median over the box's central columns and lower-middle rows, where the object
+    /// itself is and background and road are least.
+    #[default]
+    ObjectPixels,
+    /// The thesis's blend over the whole box: `0.5·mean + 0.2·median + 0.15·min + 0.15·max`.
+    BoxBlend,
+}
+
+impl ObjectStatistic {
+    pub const ALL: [ObjectStatistic; 2] = [ObjectStatistic::ObjectPixels, ObjectStatistic::BoxBlend];
+
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            ObjectStatistic::ObjectPixels => "object-pixels",
+            ObjectStatistic::BoxBlend => "box-blend",
+        }
+    }
 }
 
 /// Ranging settings.
@@ -102,29 +174,64 @@ pub struct RangingConfig {
     pub model: DistanceModel,
     /// Its coefficients; empty means the thesis's.
     pub coefficients: Vec<f64>,
+    /// A calibration file written by `darf-cli calibrate`, for the `calibrated` method.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub calibration: Option<PathBuf>,
+    /// How `depth-metric` and `fused` read an object's depth.
+    pub statistic: ObjectStatistic,
+    /// Give the distance of the object's centre (as KITTI labels do), not of its nearest visible
+    /// surface, which is what the depth map and the box's bottom edge see: a vehicle seen from
+    /// behind is about half its length farther than its rear. Applies to the metric methods.
+    pub to_centre: bool,
+    /// The `fused` method's road-plane fit.
+    pub road_fit: RoadFitConfig,
 }
 
 impl Default for RangingConfig {
     fn default() -> Self {
-        RangingConfig { method: RangingMethod::Auto, model: DistanceModel::Polynomial, coefficients: Vec::new() }
+        RangingConfig {
+            method: RangingMethod::Auto,
+            model: DistanceModel::Polynomial,
+            coefficients: Vec::new(),
+            calibration: None,
+            statistic: ObjectStatistic::ObjectPixels,
+            to_centre: true,
+            road_fit: RoadFitConfig::default(),
+        }
     }
 }
 
 /// What ranging was done, as reported with each frame.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct RangingInfo {
-    /// `thesis` or `depth-metric`.
+    /// The method that gave this frame's distances.
     pub method: String,
-    /// The distance model, for the `thesis` method.
+    /// The distance model, for the `thesis` and `calibrated` methods.
     pub model: Option<String>,
+    /// The per-object statistic, for the methods that read the depth map.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub statistic: Option<String>,
+    /// The method asked for, when this frame fell back from it (see `road_fit.reason`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub fallback_from: Option<String>,
+    /// The `fused` method's road-plane fit on this frame.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub road_fit: Option<RoadFit>,
 }
 
 /// Turns detections into relative depths and metres.
 #[derive(Debug, Clone)]
 pub struct Ranger {
+    requested: RangingMethod,
     method: RangingMethod,
     model: DistanceModel,
     coefficients: Vec<f64>,
+    calibration: Option<Calibration>,
+    camera: Option<Camera>,
+    kind: DepthKind,
+    statistic: ObjectStatistic,
+    to_centre: bool,
+    road_fit: RoadFitConfig,
 }
 
 /// The ranging of one object.
@@ -136,19 +243,18 @@ pub struct Range {
     pub distance_m: Option<f32>,
 }
 
+/// The ranging of one frame's objects.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FrameRanging {
+    /// One per object, in the order given.
+    pub ranges: Vec<Range>,
+    pub info: RangingInfo,
+}
+
 impl Ranger {
-    /// Resolves `auto` against the depth kind and checks the coefficients.
-    pub fn new(config: &RangingConfig, kind: DepthKind) -> Result<Self> {
-        let method = match (config.method, kind) {
-            (RangingMethod::Auto, DepthKind::Metric) => RangingMethod::DepthMetric,
-            (RangingMethod::Auto, DepthKind::RelativeInverse) => RangingMethod::Thesis,
-            (RangingMethod::DepthMetric, DepthKind::RelativeInverse) => {
-                return Err(Error::Config(
-                    "ranging method `depth-metric` needs a metric depth net; this one gives relative inverse depth".into(),
-                ))
-            }
-            (m, _) => m,
-        };
+    /// Resolves `auto`, checks that the method can run with this camera and depth net, and
+    /// loads the calibration file the `calibrated` method needs.
+    pub fn new(config: &RangingConfig, camera: Option<Camera>, kind: DepthKind) -> Result<Self> {
         let coefficients =
             if config.coefficients.is_empty() { config.model.thesis_coefficients().to_vec() } else { config.coefficients.clone() };
         if coefficients.len() != config.model.arity() {
@@ -159,31 +265,241 @@ impl Ranger {
                 coefficients.len()
             )));
         }
-        Ok(Ranger { method, model: config.model, coefficients })
+        let calibration = match &config.calibration {
+            Some(path) => Some(Calibration::from_file(path)?),
+            None if config.method == RangingMethod::Calibrated => {
+                return Err(Error::Config(
+                    "ranging method `calibrated` needs a calibration file (ranging.calibration or --calibration; make one with `darf-cli calibrate`)".into(),
+                ))
+            }
+            None => None,
+        };
+        let method = Ranger::resolve(config.method, camera.is_some(), kind)?;
+        Ok(Ranger {
+            requested: config.method,
+            method,
+            model: config.model,
+            coefficients,
+            calibration,
+            camera,
+            kind,
+            statistic: config.statistic,
+            to_centre: config.to_centre,
+            road_fit: config.road_fit.clone(),
+        })
     }
 
+    fn resolve(method: RangingMethod, has_camera: bool, kind: DepthKind) -> Result<RangingMethod> {
+        Ok(match (method, kind) {
+            (RangingMethod::Auto, _) if has_camera => RangingMethod::Fused,
+            (RangingMethod::Auto, DepthKind::Metric) => RangingMethod::DepthMetric,
+            (RangingMethod::Auto, DepthKind::RelativeInverse) => RangingMethod::Thesis,
+            (RangingMethod::DepthMetric, DepthKind::RelativeInverse) => {
+                return Err(Error::Config(
+                    "ranging method `depth-metric` needs a metric depth net; this one gives relative inverse depth".into(),
+                ))
+            }
+            (m @ (RangingMethod::GroundPlane | RangingMethod::Fused), _) if !has_camera => {
+                return Err(Error::Config(format!(
+                    "ranging method `{m}` needs the camera: set [camera] (fx, fy, cx, cy or kitti_calib, and height_m)"
+                )))
+            }
+            (m, _) => m,
+        })
+    }
+
+    /// The method in use (never `auto`).
+    pub fn method(&self) -> RangingMethod {
+        self.method
+    }
+
+    /// Changes the camera (per-frame calibration, as KITTI has), resolving `auto` again.
+    pub fn set_camera(&mut self, camera: Option<Camera>) -> Result<()> {
+        self.method = Ranger::resolve(self.requested, camera.is_some(), self.kind)?;
+        self.camera = camera;
+        Ok(())
+    }
+
+    /// What the next frame falls back to when the road-plane fit fails.
+    fn fallback(&self) -> RangingMethod {
+        match self.kind {
+            DepthKind::Metric => RangingMethod::DepthMetric,
+            DepthKind::RelativeInverse => RangingMethod::GroundPlane,
+        }
+    }
+
+    /// Ranges one frame's objects, given as `(class, box)`.
+    pub fn range_frame(&self, depth: &DepthMap, objects: &[(&str, BBox)]) -> FrameRanging {
+        let nearness = depth.nearness();
+        let (mut method, mut fit, mut fallback_from) = (self.method, None, None);
+        if method == RangingMethod::Fused {
+            if let Some(camera) = &self.camera {
+                let boxes: Vec<BBox> = objects.iter().map(|o| o.1).collect();
+                let f = fit_road_scale(depth, camera, &boxes, &self.road_fit);
+                if !f.reliable {
+                    tracing::debug!(reason = f.reason.as_deref().unwrap_or(""), "road-plane fit unreliable, falling back");
+                    method = self.fallback();
+                    fallback_from = Some(RangingMethod::Fused.as_str().to_owned());
+                }
+                fit = Some(f);
+            }
+        }
+        let ranges = objects
+            .iter()
+            .map(|&(class, bbox)| {
+                let relative = relative_depth(&nearness, depth.width, depth.height, &bbox);
+                let distance_m = self.distance(method, depth, relative, class, &bbox, fit.as_ref());
+                Range { relative_depth: relative.unwrap_or(f32::NAN), distance_m: distance_m.filter(|d| d.is_finite() && *d > 0.0) }
+            })
+            .collect();
+        let (model, statistic) = match method {
+            RangingMethod::Thesis => (Some(self.model.as_str().to_owned()), None),
+            RangingMethod::Calibrated => (self.calibration.as_ref().map(|c| c.model.as_str().to_owned()), None),
+            RangingMethod::DepthMetric | RangingMethod::Fused => (None, Some(self.statistic.as_str().to_owned())),
+            _ => (None, None),
+        };
+        FrameRanging { ranges, info: RangingInfo { method: method.as_str().to_owned(), model, statistic, fallback_from, road_fit: fit } }
+    }
+
+    /// The ranging info without a frame, for reports.
     pub fn info(&self) -> RangingInfo {
-        match self.method {
-            RangingMethod::DepthMetric => RangingInfo { method: "depth-metric".into(), model: None },
-            _ => RangingInfo { method: "thesis".into(), model: Some(self.model.as_str().into()) },
-        }
+        let model = match self.method {
+            RangingMethod::Thesis => Some(self.model.as_str().to_owned()),
+            RangingMethod::Calibrated => self.calibration.as_ref().map(|c| c.model.as_str().to_owned()),
+            _ => None,
+        };
+        RangingInfo { method: self.method.as_str().to_owned(), model, statistic: None, fallback_from: None, road_fit: None }
     }
 
-    /// Ranges one box. `nearness` is `depth.nearness()`, computed once per frame.
-    pub fn range(&self, depth: &DepthMap, nearness: &[f32], bbox: &BBox) -> Range {
-        let relative_depth = relative_depth(nearness, depth.width, depth.height, bbox);
-        let distance_m = match self.method {
-            RangingMethod::DepthMetric => object_depth_m(depth, bbox),
-            _ => relative_depth.map(|x| self.model.eval(&self.coefficients, x as f64) as f32),
+    fn distance(
+        &self,
+        method: RangingMethod,
+        depth: &DepthMap,
+        relative: Option<f32>,
+        class: &str,
+        bbox: &BBox,
+        fit: Option<&RoadFit>,
+    ) -> Option<f32> {
+        let surface = match method {
+            RangingMethod::Thesis | RangingMethod::Auto => {
+                return relative.map(|x| self.model.eval(&self.coefficients, x as f64) as f32)
+            }
+            RangingMethod::Calibrated => {
+                let c = self.calibration.as_ref()?;
+                return relative.map(|x| c.model.eval(&c.coefficients, x as f64) as f32);
+            }
+            RangingMethod::DepthMetric => object_statistic(depth, bbox, self.statistic, Some)?,
+            RangingMethod::Fused => {
+                let fit = fit?;
+                object_statistic(depth, bbox, self.statistic, |v| fit.metres(depth.kind, v))?
+            }
+            RangingMethod::GroundPlane => {
+                // A box cut by the frame's bottom edge does not show where the object meets the road.
+                if bbox.y2 >= depth.height as f32 - 2.0 {
+                    return None;
+                }
+                let (cx, _) = bbox.centre();
+                self.camera.as_ref()?.ground_depth(cx as f64, bbox.y2 as f64)? as f32
+            }
+        };
+        // A box cut by the frame's side shows an unknown part of the object (often the far end of
+        // a car alongside), so where its centre lies cannot be told: the visible surface stands.
+        let cut = bbox.x1 <= 1.0 || bbox.x2 >= depth.width as f32 - 1.0;
+        if !self.to_centre || cut {
+            return Some(surface);
         }
-        .filter(|d| d.is_finite() && *d > 0.0);
-        Range { relative_depth: relative_depth.unwrap_or(f32::NAN), distance_m }
+        let fx = self.camera.as_ref().map(|c| c.fx);
+        Some(surface + centre_offset_m(class, bbox.width() as f64, surface as f64, fx) as f32)
     }
+
+    /// Ranges one box with the configured method (no road-plane fit: `fused` is per frame, use
+    /// [`Ranger::range_frame`]). `nearness` is `depth.nearness()`.
+    pub fn range(&self, depth: &DepthMap, nearness: &[f32], bbox: &BBox) -> Range {
+        let relative = relative_depth(nearness, depth.width, depth.height, bbox);
+        let method = if self.method == RangingMethod::Fused { self.fallback() } else { self.method };
+        let distance_m = self.distance(method, depth, relative, "", bbox, None).filter(|d| d.is_finite() && *d > 0.0);
+        Range { relative_depth: relative.unwrap_or(f32::NAN), distance_m }
+    }
+}
+
+/// Typical ground footprint `(length, width)` in metres of a COCO class that stands on the
+/// road (KITTI's average car is 3.9 × 1.6 m); `None` for other classes.
+pub fn footprint(class: &str) -> Option<(f64, f64)> {
+    Some(match class {
+        "car" => (3.9, 1.6),
+        "truck" => (8.0, 2.5),
+        "bus" => (11.0, 2.5),
+        "person" => (0.8, 0.6),
+        "bicycle" | "motorcycle" => (1.8, 0.6),
+        _ => return None,
+    })
+}
+
+/// From an object's nearest visible surface to its centre: half its extent along the line of
+/// sight. The footprint's orientation comes from the box's apparent width at that distance
+/// (`W` seen end-on, `L` side-on); without the focal length, the mean of both orientations.
+pub fn centre_offset_m(class: &str, box_width_px: f64, surface_m: f64, fx: Option<f64>) -> f64 {
+    let Some((l, w)) = footprint(class) else { return 0.0 };
+    let Some(fx) = fx.filter(|f| *f > 0.0) else { return (l + w) / 4.0 };
+    let apparent = box_width_px * surface_m / fx;
+    // Apparent width L·sin α + W·cos α grows with α up to atan(L/W); find α by bisection.
+    let (mut lo, mut hi) = (0.0f64, l.atan2(w));
+    let width_at = |a: f64| l * a.sin() + w * a.cos();
+    let alpha = if apparent <= w {
+        0.0
+    } else if apparent >= width_at(hi) {
+        hi
+    } else {
+        for _ in 0..40 {
+            let mid = 0.5 * (lo + hi);
+            if width_at(mid) < apparent {
+                lo = mid;
+            } else {
+                hi = mid;
+            }
+        }
+        lo
+    };
+    0.5 * (l * alpha.cos() + w * alpha.sin())
 }
 
 /// SPEC §2.4: `0.5·mean + 0.2·median + 0.15·min + 0.15·max` of the normalised values in the box.
 pub fn relative_depth(nearness: &[f32], width: u32, height: u32, bbox: &BBox) -> Option<f32> {
-    let mut values = box_values(nearness, width, height, bbox);
+    blend(box_values(nearness, width, height, bbox))
+}
+
+/// Metres of an object from a metric depth map: the median over the box's central columns
+/// and lower-middle rows, where the object itself is and background and road are least.
+pub fn object_depth_m(depth: &DepthMap, bbox: &BBox) -> Option<f32> {
+    object_statistic(depth, bbox, ObjectStatistic::ObjectPixels, Some)
+}
+
+/// An object's depth in metres by `statistic`, with `to_metres` mapping each depth map value.
+pub fn object_statistic(
+    depth: &DepthMap,
+    bbox: &BBox,
+    statistic: ObjectStatistic,
+    to_metres: impl Fn(f32) -> Option<f32>,
+) -> Option<f32> {
+    let metres = |b: &BBox| -> Vec<f32> {
+        box_values(&depth.data, depth.width, depth.height, b).into_iter().filter_map(&to_metres).filter(|v| v.is_finite()).collect()
+    };
+    match statistic {
+        ObjectStatistic::ObjectPixels => {
+            let (w, h) = (bbox.width(), bbox.height());
+            let core = BBox::new(bbox.x1 + 0.25 * w, bbox.y1 + 0.4 * h, bbox.x2 - 0.25 * w, bbox.y2 - 0.1 * h);
+            let mut values = metres(&core);
+            if values.is_empty() {
+                values = metres(bbox);
+            }
+            (!values.is_empty()).then(|| median_in_place(&mut values))
+        }
+        ObjectStatistic::BoxBlend => blend(metres(bbox)),
+    }
+}
+
+/// SPEC §2.4's blend of a set of values.
+fn blend(mut values: Vec<f32>) -> Option<f32> {
     if values.is_empty() {
         return None;
     }
@@ -192,18 +508,6 @@ pub fn relative_depth(nearness: &[f32], width: u32, height: u32, bbox: &BBox) ->
     let (min, max) = values.iter().fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), &v| (lo.min(v), hi.max(v)));
     let median = median_in_place(&mut values);
     Some((0.5 * mean + 0.2 * median as f64 + 0.15 * min as f64 + 0.15 * max as f64) as f32)
-}
-
-/// Metres of an object from a metric depth map: the median over the box's central columns
-/// and lower-middle rows, where the object itself is and background and road are least.
-pub fn object_depth_m(depth: &DepthMap, bbox: &BBox) -> Option<f32> {
-    let (w, h) = (bbox.width(), bbox.height());
-    let core = BBox::new(bbox.x1 + 0.25 * w, bbox.y1 + 0.4 * h, bbox.x2 - 0.25 * w, bbox.y2 - 0.1 * h);
-    let mut values = box_values(&depth.data, depth.width, depth.height, &core);
-    if values.is_empty() {
-        values = box_values(&depth.data, depth.width, depth.height, bbox);
-    }
-    (!values.is_empty()).then(|| median_in_place(&mut values))
 }
 
 fn box_values(plane: &[f32], width: u32, height: u32, bbox: &BBox) -> Vec<f32> {
@@ -246,8 +550,8 @@ mod tests {
     #[test]
     fn depth_metric_needs_a_metric_net() {
         let cfg = RangingConfig { method: RangingMethod::DepthMetric, ..RangingConfig::default() };
-        assert!(Ranger::new(&cfg, DepthKind::RelativeInverse).is_err());
+        assert!(Ranger::new(&cfg, None, DepthKind::RelativeInverse).is_err());
         let cfg = RangingConfig { coefficients: vec![1.0], ..RangingConfig::default() };
-        assert!(Ranger::new(&cfg, DepthKind::Metric).is_err());
+        assert!(Ranger::new(&cfg, None, DepthKind::Metric).is_err());
     }
 }

@@ -18,7 +18,7 @@ pub struct ImageDirSink {
 
 impl ImageDirSink {
     pub fn create(dir: &Path) -> Result<Self> {
-        std::fs::create_dir_all(dir).map_err(|source| Error::Io { path: dir.to_owned(), source })?;
+        std::fs::create_dir_all(dir).map_err(|source| Error::Io { path: dir.to_owned(), error: source })?;
         Ok(ImageDirSink { dir: dir.to_owned() })
     }
 

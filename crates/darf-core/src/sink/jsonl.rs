@@ -23,7 +23,7 @@ impl JsonlSink {
         let out: Box<dyn Write> = if path == "-" {
             Box::new(std::io::stdout())
         } else {
-            let file = File::create(Path::new(path)).map_err(|source| Error::Io { path: path.into(), source })?;
+            let file = File::create(Path::new(path)).map_err(|source| Error::Io { path: path.into(), error: source })?;
             Box::new(BufWriter::new(file))
         };
         Ok(JsonlSink { out, name: path.to_owned() })
@@ -31,7 +31,7 @@ impl JsonlSink {
 
     fn line(&mut self, text: &str) -> Result<()> {
         let name = &self.name;
-        let io = |source| Error::Io { path: name.into(), source };
+        let io = |source| Error::Io { path: name.into(), error: source };
         self.out.write_all(text.as_bytes()).map_err(io)?;
         self.out.write_all(b"\n").map_err(io)?;
         self.out.flush().map_err(io)
@@ -52,6 +52,6 @@ impl FrameSink for JsonlSink {
     }
 
     fn finish(&mut self) -> Result<()> {
-        self.out.flush().map_err(|source| Error::Io { path: self.name.clone().into(), source })
+        self.out.flush().map_err(|source| Error::Io { path: self.name.clone().into(), error: source })
     }
 }

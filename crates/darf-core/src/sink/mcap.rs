@@ -44,8 +44,8 @@ pub struct McapSink {
 impl McapSink {
     pub fn create(path: &Path) -> Result<Self> {
         let name = path.display().to_string();
-        let err = |e: mcap::McapError| Error::Io { path: path.to_owned(), source: std::io::Error::other(e.to_string()) };
-        let file = File::create(path).map_err(|source| Error::Io { path: path.to_owned(), source })?;
+        let err = |e: mcap::McapError| Error::Io { path: path.to_owned(), error: std::io::Error::other(e.to_string()) };
+        let file = File::create(path).map_err(|source| Error::Io { path: path.to_owned(), error: source })?;
         let mut writer = mcap::Writer::new(BufWriter::new(file)).map_err(err)?;
         let image_schema = writer.add_schema("foxglove.CompressedImage", "jsonschema", COMPRESSED_IMAGE_SCHEMA.as_bytes()).map_err(err)?;
         let annotations_schema =
@@ -64,7 +64,7 @@ impl McapSink {
     }
 
     fn error(&self, detail: impl std::fmt::Display) -> Error {
-        Error::Io { path: self.path.clone().into(), source: std::io::Error::other(detail.to_string()) }
+        Error::Io { path: self.path.clone().into(), error: std::io::Error::other(detail.to_string()) }
     }
 
     fn publish(&mut self, channel: usize, time_ns: u64, message: &Value) -> Result<()> {
@@ -78,7 +78,7 @@ impl McapSink {
         let writer = self.writer.as_mut().ok_or_else(|| Error::Config("MCAP file already finished".into()))?;
         writer.write_to_known_channel(&header, &bytes).map_err(|e| Error::Io {
             path: self.path.clone().into(),
-            source: std::io::Error::other(e.to_string()),
+            error: std::io::Error::other(e.to_string()),
         })
     }
 }

@@ -1,0 +1,320 @@
+//! Distance accuracy on KITTI ground truth: every ranging method on the same matched objects.
+//!
+//! Each frame runs through the pipeline once (with the frame's own camera from its `P2` and a
+//! given mounting height); detections are matched to labels (IoU ≥ 0.5, COCO→KITTI classes,
+//! see [`crate::kitti::kitti_classes_for`]), and every method ranges the same detections on the
+//! same depth map, so the figures differ only by the method.
+
+use std::collections::BTreeMap;
+
+use serde::{Deserialize, Serialize};
+
+use crate::camera::Camera;
+use crate::error::Result;
+use crate::geometry::BBox;
+use crate::input::read_image;
+use crate::kitti::{is_evaluated, match_detections, read_labels, Dataset};
+use crate::pipeline::Pipeline;
+use crate::ranging::{ObjectStatistic, Ranger, RangingConfig, RangingMethod};
+
+/// Error statistics of one method over a set of objects; `None` where the set is empty.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Metrics {
+    pub n: usize,
+    pub abs_rel_median: Option<f64>,
+    pub abs_rel_mean: Option<f64>,
+    pub rmse_m: Option<f64>,
+    /// Share of objects with `max(d/Z, Z/d) < 1.25`.
+    pub delta_1_25: Option<f64>,
+}
+
+impl Metrics {
+    /// From `(estimate, truth)` pairs in metres.
+    pub fn of(pairs: &[(f64, f64)]) -> Metrics {
+        let n = pairs.len();
+        if n == 0 {
+            return Metrics { n, abs_rel_median: None, abs_rel_mean: None, rmse_m: None, delta_1_25: None };
+        }
+        let mut rel: Vec<f64> = pairs.iter().map(|(d, z)| (d - z).abs() / z).collect();
+        rel.sort_by(f64::total_cmp);
+        let median = if n % 2 == 1 { rel[n / 2] } else { 0.5 * (rel[n / 2 - 1] + rel[n / 2]) };
+        let mean = rel.iter().sum::<f64>() / n as f64;
+        let rmse = (pairs.iter().map(|(d, z)| (d - z).powi(2)).sum::<f64>() / n as f64).sqrt();
+        let delta = pairs.iter().filter(|(d, z)| (d / z).max(z / d) < 1.25).count() as f64 / n as f64;
+        Metrics { n, abs_rel_median: Some(median), abs_rel_mean: Some(mean), rmse_m: Some(rmse), delta_1_25: Some(delta) }
+    }
+}
+
+/// One method's figures, overall and per range bin of the true distance.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct MethodReport {
+    #[serde(flatten)]
+    pub overall: Metrics,
+    /// `0-10`, `10-20`, `20-40`, `40+` metres.
+    pub bins: BTreeMap<String, Metrics>,
+}
+
+/// The evaluation's result; serialises to the documented JSON object.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EvalReport {
+    pub n_frames: usize,
+    /// The method the configuration selects (what `darf-cli` reports by default).
+    pub default_method: String,
+    pub methods: BTreeMap<String, MethodReport>,
+    /// Share of the evaluated labels matched by a detection.
+    pub detection_recall: f64,
+    /// Share of the evaluated labels whose box centre lies in the DARF ROI.
+    pub roi_recall: f64,
+    /// Evaluated labels (classes with a COCO counterpart, not `DontCare`).
+    #[serde(skip)]
+    pub n_labels: usize,
+    /// Frames on which the road-plane fit was unreliable and `fused` fell back.
+    #[serde(skip)]
+    pub fused_fallbacks: usize,
+    /// Per method, matched objects it gave no distance for.
+    #[serde(skip)]
+    pub missing: BTreeMap<String, usize>,
+}
+
+/// One labelled object matched to a detection, with every method's distance.
+#[derive(Debug, Clone, PartialEq)]
+pub struct MatchedObject {
+    pub frame: String,
+    /// The KITTI class of the label.
+    pub class: String,
+    pub truncated: f32,
+    pub label_bbox: BBox,
+    /// The label's forward distance, metres.
+    pub z: f64,
+    /// SPEC §2.4 relative depth of the detection.
+    pub relative_depth: f64,
+    /// Method name → metres.
+    pub distances: BTreeMap<String, Option<f64>>,
+}
+
+/// How to evaluate.
+#[derive(Debug, Clone)]
+pub struct EvalOptions {
+    /// Camera height above the road (KITTI: 1.65 m); the intrinsics come from each frame's `P2`.
+    pub camera_height_m: f64,
+    pub min_iou: f32,
+    /// Evaluate only the first this many frames.
+    pub max_frames: Option<usize>,
+}
+
+impl Default for EvalOptions {
+    fn default() -> Self {
+        EvalOptions { camera_height_m: 1.65, min_iou: 0.5, max_frames: None }
+    }
+}
+
+/// A method as named in reports: `fused`, or `fused/box-blend` for the thesis's box statistic.
+pub fn method_name(method: RangingMethod, statistic: ObjectStatistic) -> String {
+    let reads_map = matches!(method, RangingMethod::DepthMetric | RangingMethod::Fused);
+    if reads_map && statistic != ObjectStatistic::ObjectPixels {
+        format!("{method}/{}", statistic.as_str())
+    } else {
+        method.as_str().to_owned()
+    }
+}
+
+/// The methods that can run with this pipeline's depth net and configuration.
+fn methods(pipeline: &mut Pipeline) -> Vec<(String, RangingConfig)> {
+    let base = pipeline.config().ranging.clone();
+    let kind = pipeline.depth_estimator().kind();
+    let mut out = Vec::new();
+    for method in RangingMethod::CONCRETE {
+        if method == RangingMethod::Calibrated && base.calibration.is_none() {
+            continue;
+        }
+        if method == RangingMethod::DepthMetric && kind != crate::depth::DepthKind::Metric {
+            continue;
+        }
+        let statistics: &[ObjectStatistic] =
+            if matches!(method, RangingMethod::DepthMetric | RangingMethod::Fused) { &ObjectStatistic::ALL } else { &[ObjectStatistic::ObjectPixels] };
+        for &statistic in statistics {
+            let config = RangingConfig { method, statistic, ..base.clone() };
+            out.push((method_name(method, statistic), config));
+        }
+    }
+    out
+}
+
+/// Runs the evaluation over a KITTI-layout folder; `progress` hears of each frame.
+pub fn evaluate_kitti(
+    pipeline: &mut Pipeline,
+    dataset: &Dataset,
+    options: &EvalOptions,
+    mut progress: impl FnMut(usize, usize, &str),
+) -> Result<(EvalReport, Vec<MatchedObject>)> {
+    let kind = pipeline.depth_estimator().kind();
+    let specs = methods(pipeline);
+    let mut rangers: Vec<(String, Ranger)> = Vec::new();
+    for (name, config) in &specs {
+        // Any camera will do here: each frame sets its own.
+        let placeholder = Camera { fx: 1.0, fy: 1.0, cx: 0.0, cy: 0.0, height_m: options.camera_height_m, pitch: 0.0, roll: 0.0 };
+        rangers.push((name.clone(), Ranger::new(config, Some(placeholder), kind)?));
+    }
+    let stems: Vec<&String> = dataset.stems.iter().take(options.max_frames.unwrap_or(usize::MAX)).collect();
+    let (mut n_labels, mut n_matched, mut in_roi, mut fallbacks) = (0usize, 0usize, 0usize, 0usize);
+    let mut objects = Vec::new();
+    let mut default_method = String::new();
+    for (i, stem) in stems.iter().enumerate() {
+        progress(i, stems.len(), stem);
+        let camera = Camera::from_kitti_calib(&dataset.calib_path(stem), options.camera_height_m)?;
+        pipeline.set_camera(Some(camera))?;
+        let frame = read_image(&dataset.image_path(stem))?;
+        let out = pipeline.process_with_maps(&frame, i as u64, stem)?;
+        if default_method.is_empty() {
+            let r = &pipeline.config().ranging;
+            default_method = method_name(pipeline.ranger().method(), r.statistic);
+        }
+        let labels = read_labels(&dataset.label_path(stem))?;
+        let dets = &out.result.detections;
+        let boxes: Vec<(&str, BBox)> = dets.iter().map(|d| (d.class.as_str(), d.bbox)).collect();
+        let matches = match_detections(&labels, boxes.iter().copied(), options.min_iou);
+        for l in labels.iter().filter(|l| is_evaluated(l)) {
+            n_labels += 1;
+            let (cx, cy) = l.bbox.centre();
+            if out.roi.contains(cx, cy) {
+                in_roi += 1;
+            }
+        }
+        n_matched += matches.len();
+        let mut per_method = Vec::new();
+        for (name, ranger) in &mut rangers {
+            ranger.set_camera(Some(camera))?;
+            let ranged = ranger.range_frame(&out.depth, &boxes);
+            if name == "fused" && ranged.info.fallback_from.is_some() {
+                fallbacks += 1;
+            }
+            per_method.push((name.clone(), ranged.ranges));
+        }
+        for &(li, di) in &matches {
+            let label = &labels[li];
+            let distances = per_method
+                .iter()
+                .map(|(name, ranges)| (name.clone(), ranges[di].distance_m.map(f64::from)))
+                .collect();
+            objects.push(MatchedObject {
+                frame: (*stem).clone(),
+                class: label.class.clone(),
+                truncated: label.truncated,
+                label_bbox: label.bbox,
+                z: label.z() as f64,
+                relative_depth: dets[di].relative_depth as f64,
+                distances,
+            });
+        }
+    }
+    let mut methods = BTreeMap::new();
+    let mut missing = BTreeMap::new();
+    for (name, _) in &specs {
+        let pairs: Vec<(f64, f64)> =
+            objects.iter().filter_map(|o| o.distances.get(name).copied().flatten().map(|d| (d, o.z))).collect();
+        missing.insert(name.clone(), objects.len() - pairs.len());
+        let bins = crate::calibrate::RANGE_BINS
+            .iter()
+            .map(|&(lo, hi, label)| {
+                let in_bin: Vec<(f64, f64)> = pairs.iter().copied().filter(|&(_, z)| z >= lo && z < hi).collect();
+                (label.to_owned(), Metrics::of(&in_bin))
+            })
+            .collect();
+        methods.insert(name.clone(), MethodReport { overall: Metrics::of(&pairs), bins });
+    }
+    let share = |k: usize| if n_labels == 0 { 0.0 } else { k as f64 / n_labels as f64 };
+    let report = EvalReport {
+        n_frames: stems.len(),
+        default_method,
+        methods,
+        detection_recall: share(n_matched),
+        roi_recall: share(in_roi),
+        n_labels,
+        fused_fallbacks: fallbacks,
+        missing,
+    };
+    Ok((report, objects))
+}
+
+impl EvalReport {
+    /// The comparison as a text table, one method a line, the default marked.
+    pub fn table(&self) -> String {
+        let pct = |v: Option<f64>| v.map_or("–".to_owned(), |v| format!("{:.1}%", v * 100.0));
+        let mut out = format!(
+            "{} frames, {} labelled objects: detection recall {:.1} %, in the DARF ROI {:.1} %; fused fell back on {} frame(s)\n",
+            self.n_frames,
+            self.n_labels,
+            self.detection_recall * 100.0,
+            self.roi_recall * 100.0,
+            self.fused_fallbacks
+        );
+        out.push_str(&format!(
+            "{:<22} {:>4} {:>8} {:>8} {:>8} {:>7} | median abs rel by range: {:>7} {:>7} {:>7} {:>7}\n",
+            "method", "n", "med rel", "mean rel", "RMSE m", "δ<1.25", "0-10", "10-20", "20-40", "40+"
+        ));
+        for (name, m) in &self.methods {
+            let o = &m.overall;
+            let marker = if *name == self.default_method { " *" } else { "" };
+            out.push_str(&format!(
+                "{:<22} {:>4} {:>8} {:>8} {:>8} {:>7} |",
+                format!("{name}{marker}"),
+                o.n,
+                pct(o.abs_rel_median),
+                pct(o.abs_rel_mean),
+                o.rmse_m.map_or("–".into(), |v| format!("{v:.2}")),
+                pct(o.delta_1_25),
+            ));
+            out.push_str(&" ".repeat(25));
+            for bin in ["0-10", "10-20", "20-40", "40+"] {
+                let b = &m.bins[bin];
+                out.push_str(&format!(" {:>7}", format!("{}({})", pct(b.abs_rel_median), b.n)));
+            }
+            if let Some(&k) = self.missing.get(name).filter(|k| **k > 0) {
+                out.push_str(&format!("  [{k} without a distance]"));
+            }
+            out.push('\n');
+        }
+        out.push_str("* the default method. The thesis's own figure, for context: 12.65 % at 2–5 m on its data.\n");
+        out
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn metrics_of_known_pairs() {
+        let m = Metrics::of(&[(11.0, 10.0), (9.0, 10.0), (30.0, 20.0)]);
+        assert_eq!(m.n, 3);
+        assert!((m.abs_rel_median.unwrap() - 0.1).abs() < 1e-12);
+        assert!((m.abs_rel_mean.unwrap() - (0.1 + 0.1 + 0.5) / 3.0).abs() < 1e-12);
+        assert!((m.rmse_m.unwrap() - (102.0f64 / 3.0).sqrt()).abs() < 1e-12);
+        assert!((m.delta_1_25.unwrap() - 2.0 / 3.0).abs() < 1e-12);
+        assert_eq!(Metrics::of(&[]).abs_rel_median, None);
+    }
+
+    #[test]
+    fn report_serialises_to_the_documented_shape() {
+        let bins = ["0-10", "10-20", "20-40", "40+"].iter().map(|b| (b.to_string(), Metrics::of(&[]))).collect();
+        let report = EvalReport {
+            n_frames: 1,
+            default_method: "fused".into(),
+            methods: [("fused".to_string(), MethodReport { overall: Metrics::of(&[(10.0, 10.0)]), bins })].into(),
+            detection_recall: 0.5,
+            roi_recall: 1.0,
+            n_labels: 2,
+            fused_fallbacks: 0,
+            missing: BTreeMap::new(),
+        };
+        let v = serde_json::to_value(&report).unwrap();
+        let mut keys: Vec<&str> = v.as_object().unwrap().keys().map(|k| k.as_str()).collect();
+        keys.sort();
+        assert_eq!(keys, ["default_method", "detection_recall", "methods", "n_frames", "roi_recall"]);
+        let fused = &v["methods"]["fused"];
+        for key in ["n", "abs_rel_median", "abs_rel_mean", "rmse_m", "delta_1_25", "bins"] {
+            assert!(fused.get(key).is_some(), "{key} missing in {fused}");
+        }
+        assert_eq!(fused["bins"]["40+"]["n"], 0);
+    }
+}

@@ -1,0 +1,293 @@
+//! KITTI object data: labels (`label_2/*.txt`), calibration (`calib/*.txt`), the folder layout,
+//! and matching detections to labels — the ground truth distances are measured against.
+
+use std::path::{Path, PathBuf};
+
+use crate::error::{Error, Result};
+use crate::geometry::BBox;
+
+/// One labelled object of a KITTI `label_2` file.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Label {
+    /// `Car`, `Van`, `Truck`, `Pedestrian`, `Person_sitting`, `Cyclist`, `Tram`, `Misc` or `DontCare`.
+    pub class: String,
+    /// 0 (fully visible in the frame) to 1 (leaving it).
+    pub truncated: f32,
+    /// 0 fully visible, 1 partly occluded, 2 largely occluded, 3 unknown.
+    pub occluded: i32,
+    pub bbox: BBox,
+    /// Height, width, length of the 3D box, metres.
+    pub dimensions: [f32; 3],
+    /// Bottom centre of the 3D box in camera coordinates, metres; `z` is the forward distance.
+    pub location: [f32; 3],
+    pub rotation_y: f32,
+    /// Line number in its file (1-based), for messages.
+    pub line: usize,
+}
+
+impl Label {
+    /// Forward distance of the object's bottom centre: the ground truth for ranging.
+    pub fn z(&self) -> f32 {
+        self.location[2]
+    }
+
+    /// KITTI's "moderate" objects: at least 25 px tall, at most partly occluded, ≤ 30 % truncated.
+    pub fn is_moderate(&self) -> bool {
+        self.bbox.height() >= 25.0 && self.occluded <= 1 && self.truncated <= 0.3
+    }
+
+    pub fn is_dont_care(&self) -> bool {
+        self.class == "DontCare"
+    }
+}
+
+/// Parses a label file's text; `path` only names the file in errors.
+pub fn parse_labels(text: &str, path: &Path) -> Result<Vec<Label>> {
+    let mut labels = Vec::new();
+    for (i, line) in text.lines().enumerate() {
+        let n = i + 1;
+        if line.trim().is_empty() {
+            continue;
+        }
+        let bad = |detail: String| Error::Parse { path: path.to_owned(), line: n, detail };
+        let f: Vec<&str> = line.split_whitespace().collect();
+        if f.len() != 15 && f.len() != 16 {
+            return Err(bad(format!("expected 15 fields (16 with a score), found {}", f.len())));
+        }
+        let num = |k: usize, name: &str| {
+            f[k].parse::<f32>()
+                .ok()
+                .filter(|v| v.is_finite())
+                .ok_or_else(|| bad(format!("field {} ({name}) is `{}`, not a number", k + 1, f[k])))
+        };
+        let occluded = f[2].parse::<i32>().map_err(|_| bad(format!("field 3 (occluded) is `{}`, not an integer", f[2])))?;
+        let bbox = BBox::new(num(4, "left")?, num(5, "top")?, num(6, "right")?, num(7, "bottom")?);
+        let class = f[0].to_owned();
+        if class != "DontCare" && (bbox.width() <= 0.0 || bbox.height() <= 0.0) {
+            return Err(bad(format!("box [{}, {}, {}, {}] is empty", bbox.x1, bbox.y1, bbox.x2, bbox.y2)));
+        }
+        labels.push(Label {
+            class,
+            truncated: num(1, "truncated")?,
+            occluded,
+            bbox,
+            dimensions: [num(8, "height")?, num(9, "width")?, num(10, "length")?],
+            location: [num(11, "x")?, num(12, "y")?, num(13, "z")?],
+            rotation_y: num(14, "rotation_y")?,
+            line: n,
+        });
+    }
+    Ok(labels)
+}
+
+/// Reads a `label_2` file.
+pub fn read_labels(path: &Path) -> Result<Vec<Label>> {
+    let text = std::fs::read_to_string(path).map_err(|source| Error::Io { path: path.to_owned(), error: source })?;
+    parse_labels(&text, path)
+}
+
+/// The projection matrices of a KITTI object calibration file.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Calib {
+    /// Camera 2's (the colour camera's) 3×4 projection matrix, row-major.
+    pub p2: [[f64; 4]; 3],
+}
+
+impl Calib {
+    /// `[fx, fy, cx, cy]` of camera 2.
+    pub fn p2_intrinsics(&self) -> [f64; 4] {
+        [self.p2[0][0], self.p2[1][1], self.p2[0][2], self.p2[1][2]]
+    }
+}
+
+/// Parses a calibration file's text (`KEY: v1 v2 …` lines; `P2` must have 12 numbers).
+pub fn parse_calib(text: &str, path: &Path) -> Result<Calib> {
+    let mut p2 = None;
+    for (i, line) in text.lines().enumerate() {
+        let n = i + 1;
+        if line.trim().is_empty() {
+            continue;
+        }
+        let bad = |detail: String| Error::Parse { path: path.to_owned(), line: n, detail };
+        let Some((key, values)) = line.split_once(':') else {
+            return Err(bad(format!("expected `KEY: values`, found `{}`", line.trim())));
+        };
+        if key.trim() != "P2" {
+            continue;
+        }
+        let v = values
+            .split_whitespace()
+            .map(|t| t.parse::<f64>().ok().filter(|v| v.is_finite()).ok_or_else(|| bad(format!("P2 value `{t}` is not a number"))))
+            .collect::<Result<Vec<f64>>>()?;
+        if v.len() != 12 {
+            return Err(bad(format!("P2 needs 12 numbers (3×4), found {}", v.len())));
+        }
+        let mut m = [[0.0; 4]; 3];
+        for (k, value) in v.into_iter().enumerate() {
+            m[k / 4][k % 4] = value;
+        }
+        p2 = Some(m);
+    }
+    let p2 = p2.ok_or_else(|| Error::Parse { path: path.to_owned(), line: 0, detail: "no P2 line".into() })?;
+    Ok(Calib { p2 })
+}
+
+/// Reads a calibration file.
+pub fn read_calib(path: &Path) -> Result<Calib> {
+    let text = std::fs::read_to_string(path).map_err(|source| Error::Io { path: path.to_owned(), error: source })?;
+    parse_calib(&text, path)
+}
+
+/// A folder in KITTI object layout: `image_2/`, `label_2/`, `calib/`.
+#[derive(Debug, Clone)]
+pub struct Dataset {
+    pub root: PathBuf,
+    /// Frame stems (`000003`) that have an image, a label and a calibration file, sorted.
+    pub stems: Vec<String>,
+}
+
+impl Dataset {
+    /// Lists the frames of `root`; a frame missing its label or calibration file is an error.
+    pub fn open(root: &Path) -> Result<Self> {
+        let images = root.join("image_2");
+        let entries = std::fs::read_dir(&images).map_err(|source| Error::Io { path: images.clone(), error: source })?;
+        let mut stems = Vec::new();
+        for entry in entries {
+            let path = entry.map_err(|source| Error::Io { path: images.clone(), error: source })?.path();
+            if !crate::input::has_image_extension(&path) {
+                continue;
+            }
+            let Some(stem) = path.file_stem().map(|s| s.to_string_lossy().into_owned()) else { continue };
+            stems.push(stem);
+        }
+        stems.sort();
+        let dataset = Dataset { root: root.to_owned(), stems };
+        for stem in &dataset.stems {
+            for p in [dataset.label_path(stem), dataset.calib_path(stem)] {
+                if !p.is_file() {
+                    return Err(Error::Config(format!("{}: missing (every image in image_2/ needs its label and calib)", p.display())));
+                }
+            }
+        }
+        Ok(dataset)
+    }
+
+    pub fn image_path(&self, stem: &str) -> PathBuf {
+        let dir = self.root.join("image_2");
+        crate::input::IMAGE_EXTENSIONS
+            .iter()
+            .map(|ext| dir.join(format!("{stem}.{ext}")))
+            .find(|p| p.is_file())
+            .unwrap_or_else(|| dir.join(format!("{stem}.png")))
+    }
+
+    pub fn label_path(&self, stem: &str) -> PathBuf {
+        self.root.join("label_2").join(format!("{stem}.txt"))
+    }
+
+    pub fn calib_path(&self, stem: &str) -> PathBuf {
+        self.root.join("calib").join(format!("{stem}.txt"))
+    }
+}
+
+/// The KITTI classes a COCO class may match: car→Car/Van, truck/bus→Truck, person→Pedestrian,
+/// bicycle/motorcycle→Cyclist (the rider and the bicycle are one KITTI object).
+pub fn kitti_classes_for(coco: &str) -> &'static [&'static str] {
+    match coco {
+        "car" => &["Car", "Van"],
+        "truck" | "bus" => &["Truck"],
+        "person" => &["Pedestrian"],
+        "bicycle" | "motorcycle" => &["Cyclist"],
+        _ => &[],
+    }
+}
+
+/// Whether a labelled object counts in evaluation: a class some COCO class maps to.
+pub fn is_evaluated(label: &Label) -> bool {
+    matches!(label.class.as_str(), "Car" | "Van" | "Truck" | "Pedestrian" | "Cyclist")
+}
+
+/// Matches labels to detections one-to-one, greedily by IoU (≥ `min_iou`), class-compatible
+/// only. Returns `(label index, detection index)` pairs.
+pub fn match_detections<'a>(
+    labels: &[Label],
+    detections: impl IntoIterator<Item = (&'a str, BBox)>,
+    min_iou: f32,
+) -> Vec<(usize, usize)> {
+    let detections: Vec<(&str, BBox)> = detections.into_iter().collect();
+    let mut pairs: Vec<(f32, usize, usize)> = Vec::new();
+    for (i, l) in labels.iter().enumerate() {
+        if !is_evaluated(l) {
+            continue;
+        }
+        for (j, (class, bbox)) in detections.iter().enumerate() {
+            let iou = l.bbox.iou(bbox);
+            if iou >= min_iou && kitti_classes_for(class).contains(&l.class.as_str()) {
+                pairs.push((iou, i, j));
+            }
+        }
+    }
+    pairs.sort_by(|a, b| b.0.total_cmp(&a.0));
+    let (mut used_l, mut used_d) = (vec![false; labels.len()], vec![false; detections.len()]);
+    let mut out = Vec::new();
+    for (_, i, j) in pairs {
+        if !used_l[i] && !used_d[j] {
+            used_l[i] = true;
+            used_d[j] = true;
+            out.push((i, j));
+        }
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const LINE: &str = "Car 0.00 0 1.55 614.24 181.78 727.31 284.77 1.57 1.73 4.15 1.00 1.75 13.22 1.62";
+
+    #[test]
+    fn parses_a_label_line() {
+        let labels = parse_labels(&format!("{LINE}\n\nDontCare -1 -1 -10 5 229 214 367 -1 -1 -1 -1000 -1000 -1000 -10\n"), Path::new("x.txt")).unwrap();
+        assert_eq!(labels.len(), 2);
+        assert_eq!(labels[0].class, "Car");
+        assert_eq!(labels[0].z(), 13.22);
+        assert_eq!(labels[0].dimensions, [1.57, 1.73, 4.15]);
+        assert!(labels[1].is_dont_care());
+        assert_eq!(labels[1].line, 3);
+    }
+
+    #[test]
+    fn malformed_label_lines_name_file_and_line() {
+        let short = format!("{LINE}\nCar 0.0 0 1.5 1 2 3\n");
+        let e = parse_labels(&short, Path::new("000001.txt")).unwrap_err().to_string();
+        assert!(e.starts_with("000001.txt:2:") && e.contains("15 fields"), "{e}");
+        let nan = LINE.replace("13.22", "far");
+        let e = parse_labels(&nan, Path::new("a.txt")).unwrap_err().to_string();
+        assert!(e.starts_with("a.txt:1:") && e.contains("field 14 (z)") && e.contains("`far`"), "{e}");
+        let empty = LINE.replace("727.31", "600.00");
+        assert!(parse_labels(&empty, Path::new("a.txt")).unwrap_err().to_string().contains("empty"));
+    }
+
+    #[test]
+    fn malformed_calib_lines_name_the_line() {
+        let e = parse_calib("P0: 1 2 3\nP2: 1 2 3\n", Path::new("c.txt")).unwrap_err().to_string();
+        assert!(e.starts_with("c.txt:2:") && e.contains("12 numbers"), "{e}");
+        let e = parse_calib("P2: 1 2 3 4 5 6 7 x 9 10 11 12\n", Path::new("c.txt")).unwrap_err().to_string();
+        assert!(e.contains("c.txt:1:") && e.contains("`x`"), "{e}");
+        let e = parse_calib("garbage line\n", Path::new("c.txt")).unwrap_err().to_string();
+        assert!(e.contains("c.txt:1:"), "{e}");
+        assert!(parse_calib("P0: 1\n", Path::new("c.txt")).unwrap_err().to_string().contains("no P2"));
+    }
+
+    #[test]
+    fn matching_is_one_to_one_and_class_aware() {
+        let labels = parse_labels(&format!("{LINE}\n{}\n", LINE.replace("Car", "Pedestrian")), Path::new("x")).unwrap();
+        let b = labels[0].bbox;
+        let m = match_detections(&labels, [("car", b), ("car", b), ("truck", b)], 0.5);
+        assert_eq!(m, vec![(0, 0)]);
+        let m = match_detections(&labels, [("person", b), ("car", b)], 0.5);
+        assert_eq!(m.len(), 2);
+        assert!(m.contains(&(1, 0)) && m.contains(&(0, 1)));
+    }
+}

@@ -1,0 +1,124 @@
+//! Distances against KITTI ground truth: the label and calibration parsers on the real files,
+//! the road-plane geometry, and every ranging method on the shared frames.
+
+mod common;
+
+use common::{config, data, kitti_stems};
+use darf_core::camera::Camera;
+use darf_core::depth::{DepthKind, DepthMap};
+use darf_core::eval::{evaluate_kitti, EvalOptions};
+use darf_core::kitti::{read_calib, read_labels, Dataset};
+use darf_core::ranging::{Ranger, RangingConfig, RangingMethod};
+use darf_core::Pipeline;
+
+#[test]
+fn real_label_and_calib_files_parse() {
+    let (mut objects, mut dont_care) = (0, 0);
+    for stem in kitti_stems() {
+        let labels = read_labels(&data(&format!("kitti/label_2/{stem}.txt"))).unwrap();
+        for l in &labels {
+            if l.is_dont_care() {
+                dont_care += 1;
+            } else {
+                objects += 1;
+                assert!((0.5..90.0).contains(&l.z()), "{stem}:{}: z {}", l.line, l.z());
+                assert!(l.bbox.width() > 0.0 && l.bbox.height() > 0.0);
+            }
+        }
+        let calib = read_calib(&data(&format!("kitti/calib/{stem}.txt"))).unwrap();
+        let [fx, fy, cx, cy] = calib.p2_intrinsics();
+        assert!((700.0..=725.0).contains(&fx) && fx == fy, "{stem}: fx {fx} fy {fy}");
+        assert!((590.0..=620.0).contains(&cx) && (165.0..=190.0).contains(&cy), "{stem}: ({cx}, {cy})");
+    }
+    assert_eq!(objects, 194, "the data manifest counts 194 objects");
+    assert!(dont_care > 0);
+    // 000003's car as the file has it.
+    let labels = read_labels(&data("kitti/label_2/000003.txt")).unwrap();
+    assert_eq!((labels[0].class.as_str(), labels[0].z(), labels[0].bbox.x1), ("Car", 13.22, 614.24));
+}
+
+#[test]
+fn ground_plane_distance_of_untruncated_cars_matches_label_z() {
+    // Geometry alone, from each label's own box: no network involved.
+    let ranging = RangingConfig { method: RangingMethod::GroundPlane, ..RangingConfig::default() };
+    let mut rel = Vec::new();
+    for stem in kitti_stems() {
+        let camera = Camera::from_kitti_calib(&data(&format!("kitti/calib/{stem}.txt")), 1.65).unwrap();
+        let ranger = Ranger::new(&ranging, Some(camera), DepthKind::Metric).unwrap();
+        let depth = DepthMap { width: 1242, height: 375, data: vec![10.0; 1242 * 375], kind: DepthKind::Metric };
+        let labels = read_labels(&data(&format!("kitti/label_2/{stem}.txt"))).unwrap();
+        let cars: Vec<_> = labels.iter().filter(|l| l.class == "Car" && l.truncated == 0.0 && l.z() <= 40.0).collect();
+        let objects: Vec<(&str, darf_core::BBox)> = cars.iter().map(|l| ("car", l.bbox)).collect();
+        let ranged = ranger.range_frame(&depth, &objects);
+        assert_eq!(ranged.info.method, "ground-plane");
+        for (l, r) in cars.iter().zip(&ranged.ranges) {
+            let d = r.distance_m.unwrap_or_else(|| panic!("{stem}:{}: no ground-plane distance", l.line)) as f64;
+            rel.push((d - l.z() as f64) / l.z() as f64);
+        }
+    }
+    let n = rel.len();
+    let mut abs: Vec<f64> = rel.iter().map(|r| r.abs()).collect();
+    abs.sort_by(f64::total_cmp);
+    let median = abs[n / 2];
+    let within_25 = abs.iter().filter(|&&r| r < 0.25).count() as f64 / n as f64;
+    eprintln!("ground-plane on {n} untruncated cars ≤ 40 m: median |d−Z|/Z {:.1} %, {:.0} % within 25 %", median * 100.0, within_25 * 100.0);
+    assert!(n >= 80, "{n} cars");
+    assert!(median < 0.10, "median {median}");
+    assert!(within_25 > 0.85, "{within_25}");
+}
+
+#[test]
+fn fused_is_the_default_with_a_camera_and_beats_thesis_and_depth_metric() {
+    let mut pipeline = Pipeline::new(&config()).unwrap();
+    let dataset = Dataset::open(&data("kitti")).unwrap();
+    let (report, objects) = evaluate_kitti(&mut pipeline, &dataset, &EvalOptions::default(), |_, _, _| {}).unwrap();
+    eprintln!("{}", report.table());
+    assert_eq!(report.n_frames, 27);
+    assert_eq!(report.default_method, "fused");
+    assert_eq!(report.fused_fallbacks, 0, "the road fit held on every KITTI frame");
+    let median = |name: &str| report.methods[name].overall.abs_rel_median.unwrap();
+    let n = |name: &str| report.methods[name].overall.n;
+    // The same objects for all three: every matched object has a distance from each.
+    assert!(n("fused") >= 100, "{} objects", n("fused"));
+    assert_eq!(n("fused"), objects.len());
+    assert_eq!((n("thesis"), n("depth-metric")), (n("fused"), n("fused")));
+    assert!(median("fused") <= 0.10, "fused median {}", median("fused"));
+    assert!(median("fused") < median("depth-metric"), "{} vs {}", median("fused"), median("depth-metric"));
+    assert!(median("fused") < median("thesis"));
+    assert!(report.methods["fused"].overall.delta_1_25.unwrap() > 0.8);
+    // Both per-object statistics are reported.
+    assert!(report.methods.contains_key("fused/box-blend") && report.methods.contains_key("depth-metric/box-blend"));
+    assert!(report.roi_recall >= 0.9 && report.detection_recall >= 0.5, "{report:?}");
+
+    // A frame's own output says how it was ranged.
+    let frame = darf_core::input::read_image(&data("kitti/image_2/000003.png")).unwrap();
+    let out = pipeline.process(&frame, 0, "000003.png").unwrap();
+    assert_eq!(out.ranging.method, "fused");
+    let fit = out.ranging.road_fit.expect("the fit is reported");
+    assert!(fit.reliable && fit.inliers >= 200, "{fit:?}");
+}
+
+#[test]
+fn fused_without_road_falls_back_and_says_so() {
+    let mut pipeline = Pipeline::new(&config()).unwrap();
+    // The camera claims to look far down: no pixel of a KITTI frame is on its road within 40 m.
+    let camera = Camera { fx: 721.0, fy: 721.0, cx: 609.0, cy: 1500.0, height_m: 1.65, pitch: 0.0, roll: 0.0 };
+    pipeline.set_camera(Some(camera)).unwrap();
+    let frame = darf_core::input::read_image(&data("kitti/image_2/000003.png")).unwrap();
+    let out = pipeline.process(&frame, 0, "000003.png").unwrap();
+    assert_eq!(out.ranging.method, "depth-metric");
+    assert_eq!(out.ranging.fallback_from.as_deref(), Some("fused"));
+    let fit = out.ranging.road_fit.unwrap();
+    assert!(!fit.reliable && fit.reason.is_some(), "{fit:?}");
+    assert!(out.detections.iter().any(|d| d.class == "car" && d.distance_m.is_some()));
+}
+
+#[test]
+fn ground_plane_and_fused_need_a_camera() {
+    for method in [RangingMethod::GroundPlane, RangingMethod::Fused] {
+        let mut cfg = config();
+        cfg.ranging.method = method;
+        let e = Pipeline::new(&cfg).err().expect("refused").to_string();
+        assert!(e.contains(method.as_str()) && e.contains("camera"), "{e}");
+    }
+}
