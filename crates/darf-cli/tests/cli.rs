@@ -33,6 +33,8 @@ fn folder_with_bad_images_processes_the_good_ones() {
     std::fs::write(dir.path().join("d.png"), EMPTY_PNG).unwrap();
     let bytes = std::fs::read(kitti("000001")).unwrap();
     std::fs::write(dir.path().join("e.png"), &bytes[..bytes.len() / 3]).unwrap();
+    let jpeg = std::fs::read(shared().join("data/street/bus.jpg")).unwrap();
+    std::fs::write(dir.path().join("f.jpg"), &jpeg[..jpeg.len() / 2]).unwrap();
     std::fs::write(dir.path().join("notes.txt"), b"ignored").unwrap();
     let out_path = dir.path().join("out.jsonl");
 
@@ -40,15 +42,16 @@ fn folder_with_bad_images_processes_the_good_ones() {
     let err = stderr(&out);
     assert_eq!(out.status.code(), Some(1), "{err}");
     assert!(!err.contains("panicked"), "{err}");
-    for bad in ["b.png", "d.png", "e.png"] {
+    for bad in ["b.png", "d.png", "e.png", "f.jpg"] {
         assert!(err.lines().any(|l| l.starts_with("error:") && l.contains(bad)), "{bad} not reported: {err}");
     }
     assert!(err.contains("not an image"), "{err}");
     assert!(err.contains("d.png: cannot decode: Format error decoding Png: Invalid image dimensions"), "{err}");
     assert!(err.contains("e.png: cannot decode: unexpected end of file"), "{err}");
 
+    assert!(err.contains("f.jpg: truncated JPEG"), "{err}");
     let lines = jsonl(&out_path);
-    assert_eq!(lines.len(), 5);
+    assert_eq!(lines.len(), 6);
     let validator = schema();
     for line in &lines {
         assert!(validator.is_valid(line), "{line}");

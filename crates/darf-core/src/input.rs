@@ -42,6 +42,9 @@ pub fn read_image(path: &Path) -> Result<RgbImage> {
 /// Decodes an encoded image held in memory (JPEG, PNG, BMP).
 pub fn decode_image(bytes: &[u8], source_name: &str) -> Result<RgbImage> {
     let err = |detail: String| Error::Image { source_name: source_name.to_owned(), detail };
+    if !jpeg_is_complete(bytes) {
+        return Err(err(format!("truncated JPEG ({} bytes, no end-of-image marker)", bytes.len())));
+    }
     let reader = ImageReader::new(std::io::Cursor::new(bytes))
         .with_guessed_format()
         .map_err(|e| err(format!("cannot read: {e}")))?;
@@ -53,4 +56,34 @@ pub fn decode_image(bytes: &[u8], source_name: &str) -> Result<RgbImage> {
         return Err(err(format!("image is {}×{}", image.width(), image.height())));
     }
     Ok(image.to_rgb8())
+}
+
+/// Whether `bytes`, if a JPEG, ends with its end-of-image marker (FF D9, maybe followed by
+/// zero padding). The JPEG decoder fills a cut-off scan with grey instead of failing, so a
+/// frame cut short on disk or in transit would otherwise pass as whole; inside the scan FF is
+/// always escaped, so the marker cannot appear there by accident. Non-JPEG bytes pass.
+pub fn jpeg_is_complete(bytes: &[u8]) -> bool {
+    if !bytes.starts_with(&[0xFF, 0xD8, 0xFF]) {
+        return true;
+    }
+    let end = bytes.iter().rposition(|&b| b != 0x00).map_or(0, |i| i + 1);
+    bytes[..end].ends_with(&[0xFF, 0xD9])
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn truncated_jpeg_is_refused_and_complete_or_padded_ones_pass() {
+        let whole = [0xFF, 0xD8, 0xFF, 0xE0, 0x00, 0x10, 0x12, 0xFF, 0x00, 0xFF, 0xD9];
+        assert!(jpeg_is_complete(&whole));
+        let mut padded = whole.to_vec();
+        padded.extend([0u8; 7]);
+        assert!(jpeg_is_complete(&padded));
+        assert!(!jpeg_is_complete(&whole[..8]));
+        assert!(jpeg_is_complete(b"\x89PNG not a jpeg"));
+        let err = decode_image(&whole[..8], "cut.jpg").unwrap_err().to_string();
+        assert!(err.contains("cut.jpg") && err.contains("truncated JPEG"), "{err}");
+    }
 }

@@ -1,0 +1,217 @@
+openapi: 3.1.0
+info:
+  title: darf-server
+  version: 0.1.0
+  description: |
+    Depth-aware object detection and ranging (DARF) as a service. Each frame goes through the
+    depth network, the Depth-Aware ROI Filter and the detector; each object comes back with its
+    class and distance in metres.
+
+    Every `/v1` route requires `Authorization: Bearer <token>` when the server was started with
+    `--token` or `DARF_TOKEN`. `/healthz`, `/readyz` and `/metrics` never do.
+
+    Errors are JSON `{"error": <code>, "detail": <sentence>}`. A refused request that carried a
+    body is answered with `Connection: close`.
+  license:
+    name: MIT OR Apache-2.0
+servers:
+  - url: http://127.0.0.1:8080
+components:
+  securitySchemes:
+    bearer:
+      type: http
+      scheme: bearer
+  parameters:
+    no_darf:
+      name: no_darf
+      in: query
+      description: Skip DARF and run the detector on the whole frame. A bare `?no_darf` means true; `false` or `0` runs DARF.
+      schema: { type: string, enum: ["", "true", "1", "yes", "false", "0", "no"] }
+    conf:
+      name: conf
+      in: query
+      description: Minimum detection confidence for this request (default from the configuration).
+      schema: { type: number, minimum: 0, maximum: 1 }
+  schemas:
+    Error:
+      type: object
+      required: [error, detail]
+      additionalProperties: false
+      properties:
+        error:
+          type: string
+          description: Stable code (`bad_message` only on a stream).
+          enum: [bad_request, bad_image, image_too_large, payload_too_large, unsupported_media_type, unauthorized,
+                 timeout, busy, shutting_down, not_ready, not_found, method_not_allowed, not_websocket, internal, bad_message]
+        detail: { type: string, description: What was wrong, in words. }
+    FrameResult:
+      description: One frame's result; the full schema is `schema/frame.schema.json` ($defs/result) in the repository.
+      type: object
+      required: [frame, source, width, height, roi, detections, ranging, timings_ms]
+      properties:
+        frame: { type: integer, minimum: 0, description: "HTTP: the server's request counter; stream: the frame's 0-based position in the stream." }
+        source: { type: string, description: "`http`, or `stream-<n>` for stream n." }
+        width: { type: integer }
+        height: { type: integer }
+        roi:
+          type: object
+          properties:
+            boxes: { type: array, items: { type: array, items: { type: number }, minItems: 4, maxItems: 4 } }
+            fraction: { type: number }
+        detections:
+          type: array
+          items:
+            type: object
+            required: [class_id, class, confidence, bbox, relative_depth, distance_m]
+            properties:
+              class_id: { type: integer }
+              class: { type: string }
+              confidence: { type: number }
+              bbox: { type: array, items: { type: number }, minItems: 4, maxItems: 4, description: "[x1, y1, x2, y2] in frame pixels" }
+              relative_depth: { type: [number, "null"] }
+              distance_m: { type: [number, "null"], description: Metres from the camera. }
+        ranging:
+          type: object
+          properties:
+            method: { enum: [thesis, depth-metric] }
+            model: { type: [string, "null"] }
+        timings_ms:
+          type: object
+          properties:
+            depth: { type: number }
+            darf: { type: number }
+            detect: { type: number }
+            ranging: { type: number }
+            total: { type: number }
+    StreamMeta:
+      description: Optional text message sent before a binary frame message.
+      type: object
+      additionalProperties: false
+      properties:
+        id: { type: [string, number], description: Echoed in the frame's reply; default the frame's 0-based position in the stream. }
+        timestamp_ms: { type: number, description: Echoed unchanged in the frame's reply. }
+    StreamMessage:
+      description: A message the server sends on `/v1/stream`.
+      oneOf:
+        - type: object
+          description: A frame's result; one per frame, in the order the frames were sent.
+          required: [type, id, timestamp_ms, result]
+          properties:
+            type: { const: result }
+            id: { type: [string, number] }
+            timestamp_ms: { type: [number, "null"] }
+            result: { $ref: "#/components/schemas/FrameResult" }
+        - type: object
+          description: A frame that could not be processed (it takes that frame's place), or, with `id` null, a text message that was not a StreamMeta. The stream stays open.
+          required: [type, id, timestamp_ms, error, detail]
+          properties:
+            type: { const: error }
+            id: { type: [string, number, "null"] }
+            timestamp_ms: { type: [number, "null"] }
+            error: { type: string }
+            detail: { type: string }
+        - type: object
+          description: Frames accepted but never processed. `queue_full` (real-time mode, sent before the next reply) or `closing` (the stream closed with frames still waiting).
+          required: [type, ids, reason]
+          properties:
+            type: { const: dropped }
+            ids: { type: array, items: { type: [string, number] } }
+            reason: { enum: [queue_full, closing] }
+paths:
+  /v1/detect:
+    post:
+      summary: Detect and range the objects in one frame.
+      security: [{ bearer: [] }, {}]
+      parameters:
+        - $ref: "#/components/parameters/no_darf"
+        - $ref: "#/components/parameters/conf"
+      requestBody:
+        required: true
+        description: The encoded frame (at most `--max-body-bytes`, at most `--max-pixels` pixels).
+        content:
+          image/jpeg: { schema: { type: string, format: binary } }
+          image/png: { schema: { type: string, format: binary } }
+      responses:
+        "200":
+          description: The frame's result.
+          content: { application/json: { schema: { $ref: "#/components/schemas/FrameResult" } } }
+        "400":
+          description: "`bad_image` (garbage, empty, truncated, 0×0), `image_too_large` (over --max-pixels), `bad_request` (empty body, bad query)."
+          content: { application/json: { schema: { $ref: "#/components/schemas/Error" } } }
+        "401": { description: Token missing or wrong., content: { application/json: { schema: { $ref: "#/components/schemas/Error" } } } }
+        "408": { description: The body did not arrive within --io-timeout., content: { application/json: { schema: { $ref: "#/components/schemas/Error" } } } }
+        "413": { description: Body over --max-body-bytes., content: { application/json: { schema: { $ref: "#/components/schemas/Error" } } } }
+        "415": { description: Content-Type missing or not image/jpeg or image/png., content: { application/json: { schema: { $ref: "#/components/schemas/Error" } } } }
+        "500": { description: The pipeline failed on a valid image., content: { application/json: { schema: { $ref: "#/components/schemas/Error" } } } }
+        "503": { description: "`busy` (--http-queue frames already waiting) or `shutting_down`.", content: { application/json: { schema: { $ref: "#/components/schemas/Error" } } } }
+  /v1/stream:
+    get:
+      summary: A camera stream over WebSocket.
+      description: |
+        Upgrade to WebSocket. Send each frame as a binary message (JPEG or PNG), optionally
+        preceded by a text StreamMeta message. The server answers each frame with one
+        StreamMessage (`result` or `error`), in order, never twice. At most one frame is at a
+        worker and `--stream-queue` wait. When the queue is full, `mode=realtime` (default) drops
+        the oldest waiting frame and reports it in a `dropped` message; `mode=lossless` stops
+        reading until there is room, so TCP slows the client. A client that sends a close frame
+        still gets the replies to what it sent, then a close frame (1000). On server shutdown the
+        server stops reading, answers the frames it accepted, and closes with 1001. A message over
+        --max-body-bytes, or a client that does not read a reply within --io-timeout, ends the
+        stream.
+      security: [{ bearer: [] }, {}]
+      parameters:
+        - $ref: "#/components/parameters/no_darf"
+        - $ref: "#/components/parameters/conf"
+        - name: mode
+          in: query
+          schema: { type: string, enum: [realtime, lossless], default: realtime }
+      responses:
+        "101": { description: Switching to WebSocket; messages are StreamMeta (client) and StreamMessage (server). }
+        "400": { description: Bad query, or not a WebSocket request., content: { application/json: { schema: { $ref: "#/components/schemas/Error" } } } }
+        "401": { description: Token missing or wrong., content: { application/json: { schema: { $ref: "#/components/schemas/Error" } } } }
+        "503": { description: Shutting down., content: { application/json: { schema: { $ref: "#/components/schemas/Error" } } } }
+  /v1/config:
+    get:
+      summary: The configuration in effect.
+      security: [{ bearer: [] }, {}]
+      responses:
+        "200":
+          description: "`pipeline`: the darf-core configuration (the TOML sections as JSON); `server`: workers, limits, queue sizes, io_timeout (seconds). The token is never shown."
+          content:
+            application/json:
+              schema:
+                type: object
+                required: [pipeline, server]
+                properties:
+                  pipeline: { type: object }
+                  server:
+                    type: object
+                    properties:
+                      workers: { type: integer }
+                      max_body_bytes: { type: integer }
+                      max_pixels: { type: integer }
+                      http_queue: { type: integer }
+                      stream_queue: { type: integer }
+                      io_timeout: { type: number }
+        "401": { description: Token missing or wrong., content: { application/json: { schema: { $ref: "#/components/schemas/Error" } } } }
+  /healthz:
+    get:
+      summary: The process is alive.
+      responses:
+        "200": { description: Alive., content: { application/json: { schema: { type: object, properties: { status: { const: ok } } } } } }
+  /readyz:
+    get:
+      summary: Models loaded and every worker up.
+      responses:
+        "200": { description: Ready., content: { application/json: { schema: { type: object, properties: { status: { const: ready }, workers: { type: integer } } } } } }
+        "503": { description: "`not_ready` or `shutting_down`.", content: { application/json: { schema: { $ref: "#/components/schemas/Error" } } } }
+  /metrics:
+    get:
+      summary: Prometheus metrics.
+      description: |
+        `darf_http_requests_total{route,status}`, `darf_stage_seconds{stage}` (histogram; stages
+        queue, decode, depth, darf, detect, ranging, total), `darf_queue_depth`,
+        `darf_frames_dropped_total`, `darf_frames_total{transport,outcome}`, `darf_active_streams`,
+        `darf_workers_up`, and the process metrics (`process_resident_memory_bytes`, ...).
+      responses:
+        "200": { description: Prometheus text format 0.0.4., content: { text/plain: { schema: { type: string } } } }

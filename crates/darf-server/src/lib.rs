@@ -1,0 +1,161 @@
+//! # darf-server
+//!
+//! The DARF pipeline as a service: `POST /v1/detect` for single frames, `GET /v1/stream`
+//! (WebSocket) for camera streams, plus health, readiness, metrics and configuration routes.
+//! The API is described in `openapi.yaml` beside this crate's `Cargo.toml`.
+//!
+//! Models load once, in [`Server::start`], into dedicated worker threads; the async runtime only
+//! moves bytes. Frames reach the workers through a round-robin [`workers::Scheduler`], so one
+//! busy stream cannot starve the others or the HTTP endpoint.
+
+pub mod error;
+pub mod http;
+pub mod metrics;
+pub mod options;
+pub mod stream;
+pub mod workers;
+
+use std::future::Future;
+use std::sync::atomic::{AtomicBool, AtomicU64};
+use std::sync::Arc;
+use std::time::Duration;
+
+use darf_core::Config;
+use serde::Serialize;
+use tokio::net::TcpListener;
+use tokio_util::sync::CancellationToken;
+use tokio_util::task::TaskTracker;
+
+pub use error::{ApiError, ServerError};
+use metrics::Metrics;
+use workers::{FrameLimits, Scheduler, Workers};
+
+/// The server's own settings (the pipeline's are in [`Config`]).
+#[derive(Debug, Clone, Serialize)]
+pub struct Settings {
+    pub workers: usize,
+    /// Bearer token for the /v1 routes; never serialised.
+    #[serde(skip)]
+    pub token: Option<String>,
+    pub max_body_bytes: usize,
+    pub max_pixels: u64,
+    pub http_queue: usize,
+    pub stream_queue: usize,
+    #[serde(serialize_with = "seconds")]
+    pub io_timeout: Duration,
+}
+
+fn seconds<S: serde::Serializer>(d: &Duration, s: S) -> Result<S::Ok, S::Error> {
+    s.serialize_f64(d.as_secs_f64())
+}
+
+impl Default for Settings {
+    fn default() -> Self {
+        Settings {
+            workers: 1,
+            token: None,
+            max_body_bytes: 16 * 1024 * 1024,
+            max_pixels: 8192 * 8192,
+            http_queue: 32,
+            stream_queue: 4,
+            io_timeout: Duration::from_secs(30),
+        }
+    }
+}
+
+/// State every handler shares.
+pub struct App {
+    pub config: Config,
+    pub settings: Settings,
+    pub metrics: Metrics,
+    pub scheduler: Arc<Scheduler>,
+    /// Cancelled when shutdown begins: streams stop reading and close after their last result.
+    pub shutdown: CancellationToken,
+    /// Open streams, awaited at shutdown (upgraded connections are outside axum's own tracking).
+    pub streams: TaskTracker,
+    pub shutting_down: AtomicBool,
+    /// Index given to the next HTTP frame.
+    pub http_frames: AtomicU64,
+}
+
+/// A started server: models loaded, workers waiting for frames.
+pub struct Server {
+    app: Arc<App>,
+    workers: Workers,
+}
+
+impl Server {
+    /// Loads the models into `settings.workers` workers; fails if any worker cannot load them.
+    pub fn start(config: Config, settings: Settings) -> Result<Server, ServerError> {
+        config.validate()?;
+        let metrics = Metrics::new()?;
+        let scheduler = Arc::new(Scheduler::default());
+        let limits = FrameLimits { max_pixels: settings.max_pixels };
+        let workers = Workers::start(settings.workers.max(1), &config, Arc::clone(&scheduler), metrics.clone(), limits)?;
+        let app = Arc::new(App {
+            config,
+            settings,
+            metrics,
+            scheduler,
+            shutdown: CancellationToken::new(),
+            streams: TaskTracker::new(),
+            shutting_down: AtomicBool::new(false),
+            http_frames: AtomicU64::new(0),
+        });
+        Ok(Server { app, workers })
+    }
+
+    pub fn app(&self) -> &Arc<App> {
+        &self.app
+    }
+
+    /// Serves until `signal` resolves, then shuts down gracefully: no new connections, HTTP
+    /// requests and stream frames already accepted finish, streams get a close frame, workers exit.
+    pub async fn serve(self, listener: TcpListener, signal: impl Future<Output = ()> + Send + 'static) -> Result<(), ServerError> {
+        let Server { app, workers } = self;
+        let router = http::router(Arc::clone(&app));
+        let shutdown_app = Arc::clone(&app);
+        let served = axum::serve(listener, router)
+            .with_graceful_shutdown(async move {
+                signal.await;
+                tracing::info!("shutting down: finishing accepted frames");
+                shutdown_app.shutting_down.store(true, std::sync::atomic::Ordering::SeqCst);
+                shutdown_app.shutdown.cancel();
+            })
+            .await;
+        app.streams.close();
+        app.streams.wait().await;
+        app.scheduler.close();
+        // Joining blocks: keep it off the runtime's threads.
+        let _ = tokio::task::spawn_blocking(move || workers.join()).await;
+        served.map_err(|source| ServerError::Io { context: "serving".into(), source })
+    }
+}
+
+/// Resolves on Ctrl-C or SIGTERM.
+pub async fn shutdown_signal() {
+    let ctrl_c = async {
+        if let Err(e) = tokio::signal::ctrl_c().await {
+            tracing::warn!("cannot listen for Ctrl-C: {e}");
+            std::future::pending::<()>().await;
+        }
+    };
+    #[cfg(unix)]
+    let terminate = async {
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(mut s) => {
+                s.recv().await;
+            }
+            Err(e) => {
+                tracing::warn!("cannot listen for SIGTERM: {e}");
+                std::future::pending::<()>().await;
+            }
+        }
+    };
+    #[cfg(not(unix))]
+    let terminate = std::future::pending::<()>();
+    tokio::select! {
+        _ = ctrl_c => {}
+        _ = terminate => {}
+    }
+}

@@ -1,0 +1,48 @@
+//! `darf-server`: the DARF pipeline over HTTP and WebSocket.
+
+use std::io::{IsTerminal, Write};
+use std::process::ExitCode;
+
+use anyhow::Context;
+use clap::Parser;
+use darf_server::options::ServerArgs;
+use darf_server::{shutdown_signal, Server};
+
+fn main() -> ExitCode {
+    tracing_subscriber::fmt()
+        .with_writer(std::io::stderr)
+        .with_ansi(std::io::stderr().is_terminal())
+        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
+        .init();
+    match run(ServerArgs::parse()) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn run(args: ServerArgs) -> anyhow::Result<()> {
+    let config = args.model.config()?;
+    // Bind before loading the models so a taken port fails at once.
+    let listener = std::net::TcpListener::bind(args.listen).with_context(|| format!("cannot listen on {}", args.listen))?;
+    listener.set_nonblocking(true).context("cannot make the listening socket non-blocking")?;
+    let settings = args.settings();
+    let workers = settings.workers;
+    let server = Server::start(config, settings).context("cannot start the inference workers")?;
+
+    let runtime = tokio::runtime::Builder::new_multi_thread().enable_all().build().context("cannot start the async runtime")?;
+    runtime.block_on(async move {
+        let listener = tokio::net::TcpListener::from_std(listener).context("cannot register the listening socket")?;
+        let addr = listener.local_addr().context("cannot read the listening address")?;
+        tracing::info!(%addr, workers, "models loaded; serving");
+        // One line on stdout so scripts (and the tests) learn the port when --listen used port 0.
+        let mut stdout = std::io::stdout();
+        writeln!(stdout, "darf-server listening on http://{addr}")?;
+        stdout.flush()?;
+        server.serve(listener, shutdown_signal()).await?;
+        tracing::info!("stopped");
+        anyhow::Ok(())
+    })
+}

@@ -1,0 +1,293 @@
+//! `GET /v1/stream`: one WebSocket per camera stream.
+//!
+//! The client sends frames as binary messages, each optionally preceded by a text message
+//! `{"id": ..., "timestamp_ms": ...}`; the server answers one message per frame, in order.
+//! A stream has one frame at a worker and up to `stream_queue` waiting. When the queue is full,
+//! real-time mode drops the oldest waiting frame (reported in a `dropped` message) and lossless
+//! mode stops reading, so TCP pushes back on the client.
+
+use std::collections::VecDeque;
+use std::sync::Arc;
+use std::time::Instant;
+
+use axum::body::Bytes;
+use axum::extract::rejection::QueryRejection;
+use axum::extract::ws::rejection::WebSocketUpgradeRejection;
+use axum::extract::ws::{CloseFrame, Message, Utf8Bytes, WebSocket, WebSocketUpgrade};
+use axum::extract::{Query, State};
+use axum::http::StatusCode;
+use axum::response::{IntoResponse, Response};
+use darf_core::{FrameOptions, FrameResult};
+use futures_util::{SinkExt, StreamExt};
+use serde::{Deserialize, Serialize};
+use serde_json::{Number, Value};
+use tokio::sync::oneshot;
+
+use crate::error::{ApiError, FrameError};
+use crate::http::{parse_query, FrameQuery};
+use crate::metrics::Queued;
+use crate::workers::{Job, SourceHandle, SubmitError};
+use crate::App;
+
+/// What a stream does when the client sends faster than the workers.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Mode {
+    /// Drop the oldest waiting frame: results stay fresh.
+    RealTime,
+    /// Stop reading until there is room: every frame gets a result.
+    Lossless,
+}
+
+/// The optional text message before a frame.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct FrameMeta {
+    id: Option<Value>,
+    timestamp_ms: Option<Number>,
+}
+
+/// Messages the server sends on a stream.
+#[derive(Debug, Serialize)]
+#[serde(tag = "type", rename_all = "snake_case")]
+enum Outgoing<'a> {
+    /// A frame's result.
+    Result { id: &'a Value, timestamp_ms: Option<Number>, result: &'a FrameResult },
+    /// A frame that could not be processed, or a message that was not understood (`id` null).
+    Error { id: Option<&'a Value>, timestamp_ms: Option<Number>, error: &'static str, detail: String },
+    /// Frames that were accepted but will get no result.
+    Dropped { ids: &'a [Value], reason: &'static str },
+}
+
+/// Handles the upgrade request: query and token were checked before the socket opens.
+pub async fn upgrade(
+    State(app): State<Arc<App>>,
+    query: Result<Query<FrameQuery>, QueryRejection>,
+    ws: Result<WebSocketUpgrade, WebSocketUpgradeRejection>,
+) -> Response {
+    let query = match parse_query(query) {
+        Ok(q) => q,
+        Err(e) => return e.into_response(),
+    };
+    let mode = match query.mode.as_deref() {
+        None | Some("realtime") | Some("real-time") => Mode::RealTime,
+        Some("lossless") => Mode::Lossless,
+        Some(other) => {
+            return ApiError::bad_request(format!("mode must be realtime or lossless, got {other:?}")).into_response()
+        }
+    };
+    let options = match query.frame_options() {
+        Ok(o) => o,
+        Err(e) => return e.into_response(),
+    };
+    let ws = match ws {
+        Ok(ws) => ws,
+        Err(e) => {
+            return ApiError::new(e.status(), "not_websocket", format!("GET /v1/stream needs a WebSocket upgrade: {}", e.body_text()))
+                .into_response()
+        }
+    };
+    if app.shutdown.is_cancelled() {
+        return ApiError::new(StatusCode::SERVICE_UNAVAILABLE, "shutting_down", "the server is shutting down").into_response();
+    }
+    let limit = app.settings.max_body_bytes;
+    let tracker = app.streams.clone();
+    ws.max_message_size(limit)
+        .max_frame_size(limit)
+        .on_upgrade(move |socket| tracker.track_future(run(app, socket, mode, options)))
+}
+
+/// A frame accepted from the client and not yet answered.
+struct Pending {
+    id: Value,
+    timestamp_ms: Option<Number>,
+    seq: u64,
+    bytes: Bytes,
+    queued: Queued,
+}
+
+struct InFlight {
+    id: Value,
+    timestamp_ms: Option<Number>,
+    result: oneshot::Receiver<Result<FrameResult, FrameError>>,
+}
+
+/// Why the loop ended, which decides the close frame.
+enum End {
+    /// The client closed or all frames were answered after shutdown began.
+    Done { going_away: bool },
+    /// The client vanished or stopped reading: nothing more can be sent.
+    Gone,
+}
+
+async fn run(app: Arc<App>, socket: WebSocket, mode: Mode, options: FrameOptions) {
+    app.metrics.active_streams.inc();
+    let source = app.scheduler.register();
+    let name = format!("stream-{}", source.id);
+    tracing::debug!(stream = %name, ?mode, "stream opened");
+    let (mut sink, mut incoming) = socket.split();
+    let capacity = app.settings.stream_queue.max(1);
+    let mut pending: VecDeque<Pending> = VecDeque::with_capacity(capacity);
+    let mut in_flight: Option<InFlight> = None;
+    let mut dropped: Vec<Value> = Vec::new();
+    let mut meta: Option<FrameMeta> = None;
+    let mut seq = 0u64;
+    let mut reading = true;
+    let mut going_away = false;
+
+    let end = loop {
+        if in_flight.is_none() {
+            if let Some(frame) = pending.pop_front() {
+                match submit(&app, &source, &name, frame, options) {
+                    Ok(f) => in_flight = Some(f),
+                    Err((id, ts)) => {
+                        // Closed: shutdown drained the workers; say so and stop.
+                        let msg = Outgoing::Error {
+                            id: Some(&id),
+                            timestamp_ms: ts,
+                            error: "shutting_down",
+                            detail: "the server is shutting down".into(),
+                        };
+                        let _ = send(&app, &mut sink, &msg).await;
+                        break End::Done { going_away: true };
+                    }
+                }
+            }
+        }
+        if !reading && in_flight.is_none() && pending.is_empty() {
+            break End::Done { going_away };
+        }
+        let can_read = reading && (mode == Mode::RealTime || pending.len() < capacity);
+        tokio::select! {
+            biased;
+            _ = app.shutdown.cancelled(), if reading => {
+                reading = false;
+                going_away = true;
+            }
+            outcome = async {
+                match in_flight.as_mut() {
+                    Some(f) => (&mut f.result).await,
+                    None => std::future::pending().await,
+                }
+            }, if in_flight.is_some() => {
+                let Some(done) = in_flight.take() else { continue };
+                if !dropped.is_empty() {
+                    let ids = std::mem::take(&mut dropped);
+                    if send(&app, &mut sink, &Outgoing::Dropped { ids: &ids, reason: "queue_full" }).await.is_err() {
+                        break End::Gone;
+                    }
+                }
+                let counter = |o: &str| app.metrics.frames.with_label_values(&["stream", o]).inc();
+                let msg = match &outcome {
+                    Ok(Ok(result)) => {
+                        counter("ok");
+                        Outgoing::Result { id: &done.id, timestamp_ms: done.timestamp_ms, result }
+                    }
+                    Ok(Err(e)) => {
+                        counter("error");
+                        let body = e.body();
+                        Outgoing::Error { id: Some(&done.id), timestamp_ms: done.timestamp_ms, error: body.error, detail: body.detail }
+                    }
+                    Err(_) => Outgoing::Error {
+                        id: Some(&done.id),
+                        timestamp_ms: done.timestamp_ms,
+                        error: "shutting_down",
+                        detail: "the worker stopped before the frame".into(),
+                    },
+                };
+                if send(&app, &mut sink, &msg).await.is_err() {
+                    break End::Gone;
+                }
+            }
+            message = incoming.next(), if can_read => match message {
+                None | Some(Err(_)) => break End::Gone,
+                Some(Ok(Message::Close(_))) => {
+                    // The client sends no more; it still gets the answers to what it sent.
+                    reading = false;
+                }
+                Some(Ok(Message::Text(text))) => match parse_meta(&text) {
+                    Ok(m) => meta = Some(m),
+                    Err(detail) => {
+                        let msg = Outgoing::Error { id: None, timestamp_ms: None, error: "bad_message", detail };
+                        if send(&app, &mut sink, &msg).await.is_err() {
+                            break End::Gone;
+                        }
+                    }
+                },
+                Some(Ok(Message::Binary(bytes))) => {
+                    let m = meta.take();
+                    let id = m.as_ref().and_then(|m| m.id.clone()).unwrap_or_else(|| Value::from(seq));
+                    let frame = Pending {
+                        id,
+                        timestamp_ms: m.and_then(|m| m.timestamp_ms),
+                        seq,
+                        bytes,
+                        queued: Queued::new(&app.metrics.queue_depth),
+                    };
+                    seq += 1;
+                    if pending.len() >= capacity {
+                        // Only real-time mode reads while full.
+                        if let Some(oldest) = pending.pop_front() {
+                            app.metrics.frames_dropped.inc();
+                            dropped.push(oldest.id);
+                        }
+                    }
+                    pending.push_back(frame);
+                }
+                Some(Ok(Message::Ping(_) | Message::Pong(_))) => {}
+            },
+        }
+    };
+
+    let left: Vec<Value> = dropped.into_iter().chain(pending.drain(..).map(|p| p.id)).collect();
+    if let End::Done { going_away } = end {
+        if !left.is_empty() {
+            let _ = send(&app, &mut sink, &Outgoing::Dropped { ids: &left, reason: "closing" }).await;
+        }
+        let close = if going_away {
+            CloseFrame { code: axum::extract::ws::close_code::AWAY, reason: Utf8Bytes::from_static("server shutting down") }
+        } else {
+            CloseFrame { code: axum::extract::ws::close_code::NORMAL, reason: Utf8Bytes::from_static("") }
+        };
+        let _ = tokio::time::timeout(app.settings.io_timeout, sink.send(Message::Close(Some(close)))).await;
+    }
+    drop(source);
+    app.metrics.active_streams.dec();
+    tracing::debug!(stream = %name, frames = seq, "stream closed");
+}
+
+fn submit(
+    app: &App,
+    source: &SourceHandle,
+    name: &str,
+    frame: Pending,
+    options: FrameOptions,
+) -> Result<InFlight, (Value, Option<Number>)> {
+    let Pending { id, timestamp_ms, seq, bytes, queued } = frame;
+    let (reply, result) = oneshot::channel();
+    let job = Job { bytes, index: seq, source_name: name.to_owned(), options, reply, queued, enqueued_at: Instant::now() };
+    // One frame per stream at a time keeps results in order and leaves room for per-stream state.
+    match app.scheduler.submit(source.id, job, 1) {
+        Ok(()) => Ok(InFlight { id, timestamp_ms, result }),
+        Err((SubmitError::Closed | SubmitError::Full, _)) => Err((id, timestamp_ms)),
+    }
+}
+
+fn parse_meta(text: &str) -> Result<FrameMeta, String> {
+    let meta: FrameMeta = serde_json::from_str(text)
+        .map_err(|e| format!("expected {{\"id\": string or number, \"timestamp_ms\": number}} before a frame: {e}"))?;
+    if let Some(id) = &meta.id {
+        if !(id.is_string() || id.is_number()) {
+            return Err(format!("id must be a string or a number, got {id}"));
+        }
+    }
+    Ok(meta)
+}
+
+async fn send(app: &App, sink: &mut futures_util::stream::SplitSink<WebSocket, Message>, msg: &Outgoing<'_>) -> Result<(), ()> {
+    let text = serde_json::to_string(msg).map_err(|_| ())?;
+    // A client that stops reading must not hold a stream forever.
+    match tokio::time::timeout(app.settings.io_timeout, sink.send(Message::Text(text.into()))).await {
+        Ok(Ok(())) => Ok(()),
+        _ => Err(()),
+    }
+}
