@@ -7,7 +7,7 @@ use darf_core::eval::{evaluate_kitti, EvalOptions};
 use darf_core::kitti::Dataset;
 use darf_core::Pipeline;
 
-use crate::options::ModelArgs;
+use darf_core::args::ModelArgs;
 
 #[derive(Debug, clap::Args)]
 pub struct Args {

@@ -2,7 +2,6 @@
 
 mod calibrate;
 mod eval;
-mod options;
 mod run;
 mod source;
 

@@ -21,7 +21,7 @@ use image::RgbImage;
 use indicatif::ProgressStyle;
 use tracing_indicatif::span_ext::IndicatifSpanExt;
 
-use crate::options::ModelArgs;
+use darf_core::args::ModelArgs;
 use crate::source::{self, Item, Selection, SourceInfo};
 
 /// Frames waiting between two stages: enough to absorb jitter, few enough to bound memory.

@@ -23,6 +23,8 @@
 //! ```
 
 pub mod annotate;
+#[cfg(feature = "clap")]
+pub mod args;
 pub mod calibrate;
 pub mod camera;
 pub mod config;

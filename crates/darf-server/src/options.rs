@@ -1,12 +1,10 @@
 //! Command-line options: the same model options as `darf-cli`, plus the server's own.
 
 use std::net::SocketAddr;
-use std::path::PathBuf;
 use std::time::Duration;
 
-use clap::{Args, Parser};
-use darf_core::depth::DepthPreset;
-use darf_core::Config;
+use clap::Parser;
+pub use darf_core::args::ModelArgs;
 
 use crate::Settings;
 
@@ -61,75 +59,5 @@ impl ServerArgs {
             stream_queue: self.stream_queue as usize,
             io_timeout: Duration::from_secs(self.io_timeout.max(1)),
         }
-    }
-}
-
-/// Where the models are and how the pipeline is configured (as in `darf-cli`).
-#[derive(Debug, Clone, Args)]
-pub struct ModelArgs {
-    /// Directory holding the models.
-    #[arg(long, env = "DARF_MODELS", value_name = "DIR")]
-    pub models: Option<PathBuf>,
-
-    /// Depth network preset: midas-small, dpt-hybrid, dpt-large, rtmonodepth.
-    #[arg(long, value_name = "PRESET")]
-    pub depth: Option<DepthPreset>,
-
-    /// Depth model file (default: the preset's file in the models directory).
-    #[arg(long, value_name = "PATH")]
-    pub depth_model: Option<PathBuf>,
-
-    /// Detector model file (Ultralytics or YOLOX ONNX export).
-    #[arg(long, value_name = "PATH")]
-    pub detector: Option<PathBuf>,
-
-    /// Configuration file (TOML); command-line options override it.
-    #[arg(long, value_name = "FILE")]
-    pub config: Option<PathBuf>,
-
-    /// Skip DARF by default: run the detector on the full frame (requests can still choose).
-    #[arg(long)]
-    pub no_darf: bool,
-
-    /// Default minimum detection confidence (requests can override it).
-    #[arg(long, value_name = "P")]
-    pub conf: Option<f32>,
-
-    /// ONNX Runtime intra-op threads per worker (0: one per core).
-    #[arg(long, value_name = "N")]
-    pub threads: Option<usize>,
-}
-
-impl ModelArgs {
-    /// Defaults, then the config file, then `DARF_MODELS`/`--models` and the other options.
-    pub fn config(&self) -> anyhow::Result<Config> {
-        let mut config = match &self.config {
-            Some(path) => Config::from_file(path)?,
-            None => Config::default(),
-        };
-        if let Some(dir) = &self.models {
-            config.models_dir = dir.clone();
-        }
-        if let Some(preset) = self.depth {
-            config.depth.preset = preset;
-            config.depth.model = None;
-        }
-        if let Some(path) = &self.depth_model {
-            config.depth.model = Some(path.clone());
-        }
-        if let Some(path) = &self.detector {
-            config.detector.model = path.clone();
-        }
-        if self.no_darf {
-            config.darf.enabled = false;
-        }
-        if let Some(conf) = self.conf {
-            config.detector.confidence = conf;
-        }
-        if let Some(threads) = self.threads {
-            config.runtime.intra_threads = threads;
-        }
-        config.validate()?;
-        Ok(config)
     }
 }

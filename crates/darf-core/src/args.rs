@@ -1,13 +1,14 @@
-//! Options every command shares: which models, which configuration.
+//! Command-line options for choosing models and configuration (feature `clap`), shared by
+//! `darf-cli` and `darf-server` so both read the same flags the same way.
 
 use std::path::PathBuf;
 
-use anyhow::Result;
 use clap::Args;
-use darf_core::camera::CameraConfig;
-use darf_core::depth::DepthPreset;
-use darf_core::ranging::RangingMethod;
-use darf_core::Config;
+use crate::camera::CameraConfig;
+use crate::depth::DepthPreset;
+use crate::ranging::RangingMethod;
+use crate::config::Config;
+use crate::error::Result;
 
 /// Where the models are and how the pipeline is configured.
 #[derive(Debug, Clone, Args)]
