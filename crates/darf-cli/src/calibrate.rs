@@ -64,8 +64,12 @@ fn collect(args: &Args, dir: &std::path::Path) -> Result<std::process::ExitCode>
     let dataset = Dataset::open(dir)?;
     let mut pipeline = Pipeline::new(&config).context("loading models")?;
     let options = EvalOptions { camera_height_m: height, ..EvalOptions::default() };
-    let (_, objects) = evaluate_kitti(&mut pipeline, &dataset, &options, |i, n, stem| eprint!("\r{}/{n} {stem}", i + 1))?;
-    eprintln!();
+    let bar = crate::progress::frames(dataset.stems.len() as u64, false);
+    let (_, objects) = evaluate_kitti(&mut pipeline, &dataset, &options, |i, _, stem| {
+        bar.set_position(i as u64 + 1);
+        bar.set_message(stem.to_owned());
+    })?;
+    bar.finish_and_clear();
     let samples: Vec<Sample> = objects
         .into_iter()
         .filter(|o| o.relative_depth.is_finite() && args.max_distance.is_none_or(|m| o.z <= m))

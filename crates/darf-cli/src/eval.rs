@@ -52,15 +52,12 @@ pub fn run(args: Args) -> Result<std::process::ExitCode> {
     anyhow::ensure!(!dataset.stems.is_empty(), "{}: no images in image_2/", args.dir.display());
     let mut pipeline = Pipeline::new(&config).context("loading models")?;
     let options = EvalOptions { camera_height_m: height, max_frames: args.max_frames, ..EvalOptions::default() };
-    let quiet = args.quiet;
-    let (report, _) = evaluate_kitti(&mut pipeline, &dataset, &options, |i, n, stem| {
-        if !quiet {
-            eprint!("\r{}/{n} {stem}", i + 1);
-        }
+    let bar = crate::progress::frames(dataset.stems.len() as u64, args.quiet);
+    let (report, _) = evaluate_kitti(&mut pipeline, &dataset, &options, |i, _, stem| {
+        bar.set_position(i as u64 + 1);
+        bar.set_message(stem.to_owned());
     })?;
-    if !quiet {
-        eprintln!();
-    }
+    bar.finish_and_clear();
     if args.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
     } else {

@@ -2,6 +2,7 @@
 
 mod calibrate;
 mod eval;
+mod progress;
 mod run;
 mod source;
 
