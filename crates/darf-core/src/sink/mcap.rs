@@ -76,10 +76,8 @@ impl McapSink {
         };
         let bytes = serde_json::to_vec(message).map_err(|e| self.error(e))?;
         let writer = self.writer.as_mut().ok_or_else(|| Error::Config("MCAP file already finished".into()))?;
-        writer.write_to_known_channel(&header, &bytes).map_err(|e| Error::Io {
-            path: self.path.clone().into(),
-            error: std::io::Error::other(e.to_string()),
-        })
+        let written = writer.write_to_known_channel(&header, &bytes).map_err(|e| e.to_string());
+        written.map_err(|e| self.error(e))
     }
 }
 
