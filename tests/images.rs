@@ -66,31 +66,15 @@ fn kitti_000003_car_at_its_distance() {
     assert_eq!(result.ranging.method, "depth-metric");
 }
 
-/// Matches each labelled car to at most one `car` detection (IoU ≥ 0.5, best first).
+/// Each labelled car with at most one `car` detection (IoU ≥ 0.5, best first), by the
+/// evaluation's own matching restricted to cars.
 fn match_cars<'a>(labels: &[common::Label], dets: &'a [RangedDetection]) -> Vec<(common::Label, &'a RangedDetection)> {
-    let mut pairs: Vec<(f32, usize, usize)> = Vec::new();
-    for (i, l) in labels.iter().enumerate() {
-        if l.class != "Car" && l.class != "Van" {
-            continue;
-        }
-        for (j, d) in dets.iter().enumerate() {
-            let iou = l.bbox.iou(&d.bbox);
-            if d.class == "car" && iou >= 0.5 {
-                pairs.push((iou, i, j));
-            }
-        }
-    }
-    pairs.sort_by(|a, b| b.0.total_cmp(&a.0));
-    let (mut used_l, mut used_d) = (vec![false; labels.len()], vec![false; dets.len()]);
-    let mut out = Vec::new();
-    for (_, i, j) in pairs {
-        if !used_l[i] && !used_d[j] {
-            used_l[i] = true;
-            used_d[j] = true;
-            out.push((labels[i].clone(), &dets[j]));
-        }
-    }
-    out
+    let cars: Vec<common::Label> = labels.iter().filter(|l| l.class == "Car" || l.class == "Van").cloned().collect();
+    let car_dets: Vec<&RangedDetection> = dets.iter().filter(|d| d.class == "car").collect();
+    darf_core::kitti::match_detections(&cars, car_dets.iter().map(|d| (d.class.as_str(), d.bbox)), 0.5)
+        .into_iter()
+        .map(|(i, j)| (cars[i].clone(), car_dets[j]))
+        .collect()
 }
 
 #[test]
