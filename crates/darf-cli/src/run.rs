@@ -225,13 +225,23 @@ fn video_sink(path: &std::path::Path, _info: &SourceInfo) -> Result<Box<dyn Fram
     bail!("{}: --out-video needs darf-cli built with the `video` feature", path.display())
 }
 
-/// Finishes one item through both pipeline stages.
-fn through_stages(depth: &mut DepthStage, detect: &mut DetectStage, item: Item, decode_ms: f64) -> Done {
+/// Stage one for an item: its depth, or the failure it already is.
+fn depth_step(depth: &mut DepthStage, item: Item, decode_ms: f64) -> Stage2 {
     match item {
-        Item::Frame { index, timestamp_ms, source, image } => {
-            let outcome = depth
-                .run(&image, &source)
-                .and_then(|d| detect.run(&image, d, index, &source, &FrameOptions::default()))
+        Item::Frame { index, timestamp_ms, source, image } => match depth.run(&image, &source) {
+            Ok(d) => Stage2::Ready { index, timestamp_ms, source, image, depth: d, decode_ms },
+            Err(e) => Stage2::Done(Done { index, timestamp_ms, source, decode_ms, outcome: Err(e.to_string()) }),
+        },
+        Item::Failed(f) => Stage2::Done(Done::failed(f, decode_ms)),
+    }
+}
+
+/// Stage two: DARF, detection and ranging of a frame with its depth.
+fn detect_step(detect: &mut DetectStage, next: Stage2) -> Done {
+    match next {
+        Stage2::Ready { index, timestamp_ms, source, image, depth, decode_ms } => {
+            let outcome = detect
+                .run(&image, depth, index, &source, &FrameOptions::default())
                 .map(|mut out| {
                     out.result.timestamp_ms = timestamp_ms;
                     (image, out)
@@ -239,7 +249,7 @@ fn through_stages(depth: &mut DepthStage, detect: &mut DetectStage, item: Item, 
                 .map_err(|e| e.to_string());
             Done { index, timestamp_ms, source, decode_ms, outcome }
         }
-        Item::Failed(f) => Done::failed(f, decode_ms),
+        Stage2::Done(done) => done,
     }
 }
 
@@ -250,7 +260,7 @@ fn run_serial(items: source::Items, pipeline: Pipeline, write: &mut dyn FnMut(Do
         let t = Instant::now();
         let Some(item) = items.next() else { return Ok(()) };
         let decode_ms = t.elapsed().as_secs_f64() * 1e3;
-        write(through_stages(&mut depth, &mut detect, item?, decode_ms))?;
+        write(detect_step(&mut detect, depth_step(&mut depth, item?, decode_ms)))?;
     }
 }
 
@@ -278,13 +288,7 @@ fn run_staged(
         let reader = scope.spawn(move || read_stage(&input, selection, timeout, stop, to_depth));
         scope.spawn(move || {
             for (item, decode_ms) in from_reader {
-                let next = match item {
-                    Item::Frame { index, timestamp_ms, source, image } => match depth.run(&image, &source) {
-                        Ok(d) => Stage2::Ready { index, timestamp_ms, source, image, depth: d, decode_ms },
-                        Err(e) => Stage2::Done(Done { index, timestamp_ms, source, decode_ms, outcome: Err(e.to_string()) }),
-                    },
-                    Item::Failed(f) => Stage2::Done(Done::failed(f, decode_ms)),
-                };
+                let next = depth_step(&mut depth, item, decode_ms);
                 if to_detect.send(next).is_err() {
                     break;
                 }
@@ -292,19 +296,7 @@ fn run_staged(
         });
         scope.spawn(move || {
             for next in from_depth {
-                let done = match next {
-                    Stage2::Ready { index, timestamp_ms, source, image, depth: d, decode_ms } => {
-                        let outcome = detect
-                            .run(&image, d, index, &source, &FrameOptions::default())
-                            .map(|mut out| {
-                                out.result.timestamp_ms = timestamp_ms;
-                                (image, out)
-                            })
-                            .map_err(|e| e.to_string());
-                        Done { index, timestamp_ms, source, decode_ms, outcome }
-                    }
-                    Stage2::Done(done) => done,
-                };
+                let done = detect_step(&mut detect, next);
                 if to_output.send(done).is_err() {
                     break;
                 }
