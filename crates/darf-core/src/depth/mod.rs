@@ -220,8 +220,3 @@ pub(crate) fn run_depth(
     }
     Ok((data, out_w))
 }
-
-/// Loads a depth model from `path`, with the preset chosen in config.
-pub fn load(preset: DepthPreset, path: &Path, runtime: &RuntimeConfig) -> Result<Box<dyn DepthEstimator>> {
-    preset.load(path, runtime)
-}
