@@ -1,5 +1,6 @@
 //! `darf-cli`: depth-aware detection and ranging from the command line.
 
+mod bench;
 mod calibrate;
 mod eval;
 mod progress;
@@ -31,6 +32,8 @@ enum Command {
     Calibrate(calibrate::Args),
     /// Measure distance accuracy against ground truth.
     Eval(eval::Args),
+    /// Time DARF against the full-frame detector and the pipeline without DARF, side by side.
+    Bench(bench::Args),
 }
 
 fn main() -> ExitCode {
@@ -50,6 +53,7 @@ fn main() -> ExitCode {
     let outcome = match cli.command {
         Some(Command::Calibrate(args)) => calibrate::run(args),
         Some(Command::Eval(args)) => eval::run(args),
+        Some(Command::Bench(args)) => bench::run(args),
         None => run::run(cli.run),
     };
     match outcome {

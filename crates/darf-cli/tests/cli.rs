@@ -3,9 +3,9 @@
 mod common;
 
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+use std::process::Command;
 
-use common::{darf, jsonl, shared, stderr};
+use common::{darf, darf_sub, jsonl, shared, stderr};
 
 fn kitti(stem: &str) -> PathBuf {
     shared().join("data/kitti/image_2").join(format!("{stem}.png"))
@@ -172,17 +172,6 @@ fn no_darf_runs_the_full_frame() {
 
 fn kitti_dir() -> PathBuf {
     shared().join("data/kitti")
-}
-
-/// A subcommand (`calibrate`, `eval kitti`) with the shared models.
-fn darf_sub(command: &[&str], args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_darf-cli"))
-        .args(command)
-        .arg("--models")
-        .arg(shared().join("models"))
-        .args(args)
-        .output()
-        .expect("darf-cli runs")
 }
 
 /// Samples on the thesis's polynomial at 2–5 m, with a little deterministic spread.

@@ -15,6 +15,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     if let Ok(t) = std::env::var("EDGE") { darf.edge_threshold = t.parse()?; }
     if let Ok(t) = std::env::var("RANGE") { darf.near_range_m = t.parse()?; }
     if let Ok(t) = std::env::var("GROUND") { darf.exclude_ground = true; darf.ground_min_slope = t.parse()?; }
+    if let Ok(t) = std::env::var("BOX_COST") { darf.box_cost_px = t.parse()?; }
     let filter = DarfFilter::new(darf);
     let t = std::time::Instant::now();
     for _ in 0..20 { let _ = filter.apply(&depth); }

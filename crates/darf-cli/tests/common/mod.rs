@@ -21,6 +21,17 @@ pub fn darf(args: &[&str]) -> Output {
         .expect("darf-cli runs")
 }
 
+/// A subcommand (`calibrate`, `eval kitti`, `bench`) with the shared models.
+pub fn darf_sub(command: &[&str], args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_darf-cli"))
+        .args(command)
+        .arg("--models")
+        .arg(shared().join("models"))
+        .args(args)
+        .output()
+        .expect("darf-cli runs")
+}
+
 pub fn stderr(out: &Output) -> String {
     String::from_utf8_lossy(&out.stderr).into_owned()
 }

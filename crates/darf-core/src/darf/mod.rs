@@ -70,6 +70,9 @@ pub struct DarfConfig {
     /// A component counts as cut when at least this many of its border pixels (working
     /// resolution) continue smoothly into non-near depth.
     pub cut_min_px: u32,
+    /// What one more detector crop costs, as an area in frame pixels: a component's box is cut
+    /// into tighter ones, and boxes are merged, wherever that saves more area than this.
+    pub box_cost_px: f32,
 }
 
 impl Default for DarfConfig {
@@ -90,6 +93,7 @@ impl Default for DarfConfig {
             cut_min_px: 3,
             exclude_ground: false,
             ground_min_slope: 0.0025,
+            box_cost_px: 20_000.0,
         }
     }
 }
@@ -199,19 +203,23 @@ impl DarfFilter {
         }
 
         let min_px = ((cfg.min_component_px as f32) / (sx * sy)).ceil().max(1.0) as usize;
-        let components = regions::components(&near, &edges, ww, wh, min_px);
+        let (components, kept) = regions::label(&near, &edges, ww, wh, min_px);
 
+        let box_cost = cfg.box_cost_px.max(0.0) / (sx * sy);
         let mut boxes = Vec::with_capacity(components.len());
         for c in &components {
-            let mut b = BBox::new(c.x0 as f32 * sx, c.y0 as f32 * sy, (c.x1 + 1) as f32 * sx, (c.y1 + 1) as f32 * sy);
-            if c.cut_px >= cfg.cut_min_px as usize {
-                let px = (b.width() * cfg.pad_ratio).max(cfg.pad_min_px);
-                let py = (b.height() * cfg.pad_ratio).max(cfg.pad_min_px);
-                b = BBox::new(b.x1 - px, b.y1 - py, b.x2 + px, b.y2 + py);
+            let rect = regions::Rect { x0: c.x0, y0: c.y0, x1: c.x1, y1: c.y1 };
+            for r in regions::cover(&kept, ww, rect, box_cost) {
+                let mut b = BBox::new(r.x0 as f32 * sx, r.y0 as f32 * sy, (r.x1 + 1) as f32 * sx, (r.y1 + 1) as f32 * sy);
+                if c.cut_px >= cfg.cut_min_px as usize {
+                    let px = (b.width() * cfg.pad_ratio).max(cfg.pad_min_px);
+                    let py = (b.height() * cfg.pad_ratio).max(cfg.pad_min_px);
+                    b = BBox::new(b.x1 - px, b.y1 - py, b.x2 + px, b.y2 + py);
+                }
+                boxes.push(b.clamp(fw as f32, fh as f32));
             }
-            boxes.push(b.clamp(fw as f32, fh as f32));
         }
-        let boxes = regions::merge_overlapping(boxes);
+        let boxes = regions::merge_boxes(boxes, cfg.box_cost_px.max(0.0));
         let roi = Roi::from_boxes(boxes, depth.width, depth.height);
         (roi, DarfDebug { work_width: ww, work_height: wh, smoothed, edges, near, components })
     }
