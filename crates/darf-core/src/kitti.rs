@@ -1,5 +1,6 @@
 //! KITTI object data: labels (`label_2/*.txt`), calibration (`calib/*.txt`), the folder layout,
-//! and matching detections to labels — the ground truth distances are measured against.
+//! and matching detections to labels — the ground truth distances are measured against — and
+//! KITTI tracking labels (`label_02/*.txt`) with a raw drive's frame timestamps.
 
 use std::path::{Path, PathBuf};
 
@@ -84,6 +85,146 @@ pub fn parse_labels(text: &str, path: &Path) -> Result<Vec<Label>> {
 pub fn read_labels(path: &Path) -> Result<Vec<Label>> {
     let text = std::fs::read_to_string(path).map_err(|source| Error::Io { path: path.to_owned(), error: source })?;
     parse_labels(&text, path)
+}
+
+/// One row of a KITTI tracking label file (`label_02/NNNN.txt`): an object in one frame of a
+/// sequence, with the track id that links it across frames.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TrackLabel {
+    /// Frame index in the sequence (0-based, the video's frame number).
+    pub frame: u64,
+    /// The same physical object keeps its id across frames; −1 only for `DontCare` regions.
+    pub track_id: i64,
+    /// `Car`, `Van`, `Truck`, `Pedestrian`, `Person_sitting`, `Cyclist`, `Tram`, `Misc` or `DontCare`.
+    pub class: String,
+    /// Tracking labels grade truncation as an integer: 0 none, 1 partly, 2 largely (−1 for `DontCare`).
+    pub truncated: i32,
+    /// 0 fully visible, 1 partly occluded, 2 largely occluded, 3 unknown (−1 for `DontCare`).
+    pub occluded: i32,
+    pub bbox: BBox,
+    /// Height, width, length of the 3D box, metres.
+    pub dimensions: [f32; 3],
+    /// Bottom centre of the 3D box in camera coordinates, metres; `z` is the forward distance.
+    pub location: [f32; 3],
+    pub rotation_y: f32,
+    /// Line number in its file (1-based), for messages.
+    pub line: usize,
+}
+
+impl TrackLabel {
+    /// Forward distance of the object's bottom centre: the ground truth for ranging.
+    pub fn z(&self) -> f32 {
+        self.location[2]
+    }
+
+    pub fn is_dont_care(&self) -> bool {
+        self.class == "DontCare"
+    }
+}
+
+/// Parses a tracking label file's text (17 fields a line, 18 with a score); `path` only names
+/// the file in errors.
+pub fn parse_track_labels(text: &str, path: &Path) -> Result<Vec<TrackLabel>> {
+    let mut labels = Vec::new();
+    for (i, line) in text.lines().enumerate() {
+        let n = i + 1;
+        if line.trim().is_empty() {
+            continue;
+        }
+        let bad = |detail: String| Error::Parse { path: path.to_owned(), line: n, detail };
+        let f: Vec<&str> = line.split_whitespace().collect();
+        if f.len() != 17 && f.len() != 18 {
+            return Err(bad(format!("expected 17 fields (18 with a score), found {}", f.len())));
+        }
+        let num = |k: usize, name: &str| {
+            f[k].parse::<f32>()
+                .ok()
+                .filter(|v| v.is_finite())
+                .ok_or_else(|| bad(format!("field {} ({name}) is `{}`, not a number", k + 1, f[k])))
+        };
+        let int = |k: usize, name: &str| {
+            f[k].parse::<i64>().map_err(|_| bad(format!("field {} ({name}) is `{}`, not an integer", k + 1, f[k])))
+        };
+        let frame = u64::try_from(int(0, "frame")?).map_err(|_| bad(format!("frame `{}` is negative", f[0])))?;
+        let track_id = int(1, "track id")?;
+        let class = f[2].to_owned();
+        let dont_care = class == "DontCare";
+        if (track_id < 0 && !dont_care) || track_id < -1 {
+            return Err(bad(format!("track id {track_id} (only DontCare regions have −1)")));
+        }
+        let grade = |k: usize, name: &str| {
+            int(k, name).and_then(|v| i32::try_from(v).map_err(|_| bad(format!("field {} ({name}) `{v}` is out of range", k + 1))))
+        };
+        let bbox = BBox::new(num(6, "left")?, num(7, "top")?, num(8, "right")?, num(9, "bottom")?);
+        if !dont_care && (bbox.width() <= 0.0 || bbox.height() <= 0.0) {
+            return Err(bad(format!("box [{}, {}, {}, {}] is empty", bbox.x1, bbox.y1, bbox.x2, bbox.y2)));
+        }
+        labels.push(TrackLabel {
+            frame,
+            track_id,
+            class,
+            truncated: grade(3, "truncated")?,
+            occluded: grade(4, "occluded")?,
+            bbox,
+            dimensions: [num(10, "height")?, num(11, "width")?, num(12, "length")?],
+            location: [num(13, "x")?, num(14, "y")?, num(15, "z")?],
+            rotation_y: num(16, "rotation_y")?,
+            line: n,
+        });
+    }
+    Ok(labels)
+}
+
+/// Reads a tracking `label_02` file.
+pub fn read_track_labels(path: &Path) -> Result<Vec<TrackLabel>> {
+    let text = std::fs::read_to_string(path).map_err(|source| Error::Io { path: path.to_owned(), error: source })?;
+    parse_track_labels(&text, path)
+}
+
+/// Parses a raw drive's `image_02_timestamps.txt` (`2011-09-26 13:02:25.964389445` a line) into
+/// seconds since its first line: the capture times, which jitter around the nominal 10 fps that
+/// a re-encoded video's timestamps show.
+pub fn parse_timestamps(text: &str, path: &Path) -> Result<Vec<f64>> {
+    let mut out = Vec::new();
+    for (i, line) in text.lines().enumerate() {
+        let line = line.trim();
+        if line.is_empty() {
+            continue;
+        }
+        let bad = || Error::Parse { path: path.to_owned(), line: i + 1, detail: format!("`{line}` is not `YYYY-MM-DD hh:mm:ss.fraction`") };
+        let (date, time) = line.split_once(' ').ok_or_else(bad)?;
+        let ymd: Vec<i64> = date.split('-').map(|v| v.parse().map_err(|_| bad())).collect::<Result<_>>()?;
+        let hms: Vec<&str> = time.trim().split(':').collect();
+        let [y, m, d] = ymd[..] else { return Err(bad()) };
+        let [h, min, sec] = hms[..] else { return Err(bad()) };
+        let (whole, fraction) = sec.split_once('.').unwrap_or((sec, "0"));
+        let (h, min, whole): (i64, i64, i64) = (h.parse().map_err(|_| bad())?, min.parse().map_err(|_| bad())?, whole.parse().map_err(|_| bad())?);
+        if fraction.is_empty() || !fraction.bytes().all(|c| c.is_ascii_digit()) {
+            return Err(bad());
+        }
+        let fraction: f64 = format!("0.{fraction}").parse().map_err(|_| bad())?;
+        if !(1..=12).contains(&m) || !(1..=31).contains(&d) || !(0..24).contains(&h) || !(0..60).contains(&min) || !(0..61).contains(&whole) {
+            return Err(bad());
+        }
+        // Days since 1970-01-01 of a Gregorian date (H. Hinnant's `days_from_civil`), so a
+        // sequence that runs past midnight stays monotonic.
+        let y = if m <= 2 { y - 1 } else { y };
+        let era = y.div_euclid(400);
+        let yoe = y - era * 400;
+        let doy = (153 * ((m + 9) % 12) + 2) / 5 + d - 1;
+        let days = era * 146_097 + yoe * 365 + yoe / 4 - yoe / 100 + doy - 719_468;
+        // Whole seconds stay integers until the first is subtracted: an f64 of seconds since
+        // 1970 would keep only about 0.2 µs.
+        out.push((((days * 24 + h) * 60 + min) * 60 + whole, fraction));
+    }
+    let (first_whole, first_fraction) = out.first().copied().unwrap_or((0, 0.0));
+    Ok(out.into_iter().map(|(w, f)| (w - first_whole) as f64 + (f - first_fraction)).collect())
+}
+
+/// Reads a raw drive's `image_02_timestamps.txt`; see [`parse_timestamps`].
+pub fn read_timestamps(path: &Path) -> Result<Vec<f64>> {
+    let text = std::fs::read_to_string(path).map_err(|source| Error::Io { path: path.to_owned(), error: source })?;
+    parse_timestamps(&text, path)
 }
 
 /// The projection matrices of a KITTI object calibration file.
@@ -278,6 +419,54 @@ mod tests {
         let e = parse_calib("garbage line\n", Path::new("c.txt")).unwrap_err().to_string();
         assert!(e.contains("c.txt:1:"), "{e}");
         assert!(parse_calib("P0: 1\n", Path::new("c.txt")).unwrap_err().to_string().contains("no P2"));
+    }
+
+    /// Sequence 0000 of the KITTI tracking training set, as shipped in shared/.
+    fn sequence_0000(rel: &str) -> std::path::PathBuf {
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data/kitti_tracking/0000").join(rel)
+    }
+
+    #[test]
+    fn parses_the_real_tracking_labels() {
+        let labels = read_track_labels(&sequence_0000("label_02/0000.txt")).unwrap();
+        assert_eq!(labels.len(), 1089);
+        let frames: std::collections::BTreeSet<u64> = labels.iter().map(|l| l.frame).collect();
+        assert_eq!(frames.len(), 154);
+        assert_eq!((frames.first(), frames.last()), (Some(&0), Some(&153)));
+        let van = labels.iter().find(|l| l.track_id == 0).unwrap();
+        assert_eq!((van.frame, van.class.as_str(), van.truncated, van.occluded, van.line), (0, "Van", 0, 0, 3));
+        let want: [f64; 4] = [296.744956, 161.752147, 455.226042, 292.372804];
+        assert!(<[f32; 4]>::from(van.bbox).iter().zip(want).all(|(g, w)| (f64::from(*g) - w).abs() < 1e-4), "{:?}", van.bbox);
+        assert!((van.z() - 13.410495).abs() < 1e-5);
+        let cyclist = labels.iter().find(|l| l.track_id == 1).unwrap();
+        assert_eq!(cyclist.class, "Cyclist");
+        assert!(labels.iter().filter(|l| l.is_dont_care()).all(|l| l.track_id == -1));
+    }
+
+    #[test]
+    fn malformed_tracking_lines_name_file_and_line() {
+        let good = "0 0 Van 0 0 -1.79 296.7 161.7 455.2 292.3 2.0 1.82 4.43 -4.55 1.85 13.41 -2.11";
+        let e = parse_track_labels(&format!("{good}\n{}\n", good.replace(" 13.41", "")), Path::new("0000.txt")).unwrap_err().to_string();
+        assert!(e.starts_with("0000.txt:2:") && e.contains("17 fields"), "{e}");
+        let e = parse_track_labels(&good.replace("0 0 Van", "0 x Van"), Path::new("s.txt")).unwrap_err().to_string();
+        assert!(e.starts_with("s.txt:1:") && e.contains("track id") && e.contains("`x`"), "{e}");
+        let e = parse_track_labels(&good.replace("0 0 Van", "0 -1 Van"), Path::new("s.txt")).unwrap_err().to_string();
+        assert!(e.contains("DontCare"), "{e}");
+        let e = parse_track_labels(&good.replace("13.41", "far"), Path::new("s.txt")).unwrap_err().to_string();
+        assert!(e.contains("field 16 (z)"), "{e}");
+        assert!(parse_track_labels(&good.replace("455.2", "200.0"), Path::new("s.txt")).unwrap_err().to_string().contains("empty"));
+    }
+
+    #[test]
+    fn timestamps_are_seconds_since_the_first() {
+        let t = read_timestamps(&sequence_0000("raw/image_02_timestamps.txt")).unwrap();
+        assert_eq!(t.len(), 154);
+        assert_eq!(t[0], 0.0);
+        assert!(t.windows(2).all(|w| (w[1] - w[0] - 0.1).abs() < 0.01), "10 fps with jitter");
+        let t = parse_timestamps("2011-09-26 23:59:59.900000000\n2011-09-27 00:00:00.000000000\n", Path::new("t")).unwrap();
+        assert!((t[1] - 0.1).abs() < 1e-9, "{t:?}");
+        let e = parse_timestamps("2011-09-26 13:02:25.96\n13:02:26\n", Path::new("t.txt")).unwrap_err().to_string();
+        assert!(e.starts_with("t.txt:2:"), "{e}");
     }
 
     #[test]
