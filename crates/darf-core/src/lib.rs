@@ -36,6 +36,7 @@ pub mod eval;
 pub mod geometry;
 pub mod input;
 pub mod kitti;
+pub mod mot;
 pub mod output;
 pub mod pipeline;
 pub mod preprocess;
