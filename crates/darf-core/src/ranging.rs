@@ -330,7 +330,8 @@ impl Ranger {
 
     /// Ranges one frame's objects, given as `(class, box)`.
     pub fn range_frame(&self, depth: &DepthMap, objects: &[(&str, BBox)]) -> FrameRanging {
-        let nearness = depth.nearness();
+        // Only the boxes' pixels are normalised, not the whole map.
+        let scale = depth.nearness_scale();
         let (mut method, mut fit, mut fallback_from) = (self.method, None, None);
         if method == RangingMethod::Fused {
             if let Some(camera) = &self.camera {
@@ -347,7 +348,9 @@ impl Ranger {
         let ranges = objects
             .iter()
             .map(|&(class, bbox)| {
-                let relative = relative_depth(&nearness, depth.width, depth.height, &bbox);
+                let mut values = box_values(&depth.data, depth.width, depth.height, &bbox);
+                values.iter_mut().for_each(|v| *v = scale.apply(*v));
+                let relative = blend(values);
                 let distance_m = self.distance(method, depth, relative, class, &bbox, fit.as_ref());
                 Range { relative_depth: relative.unwrap_or(f32::NAN), distance_m: distance_m.filter(|d| d.is_finite() && *d > 0.0) }
             })

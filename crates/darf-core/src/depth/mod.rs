@@ -42,16 +42,55 @@ impl DepthMap {
     ///
     /// Metric depth is inverted first, so both kinds normalise the same quantity.
     pub fn nearness(&self) -> Vec<f32> {
-        let inverse: Vec<f32> = match self.kind {
-            DepthKind::RelativeInverse => self.data.clone(),
-            DepthKind::Metric => self.data.iter().map(|&z| 1.0 / z.max(1e-3)).collect(),
-        };
-        normalize_unit(inverse)
+        let scale = self.nearness_scale();
+        self.data.iter().map(|&v| scale.apply(v)).collect()
+    }
+
+    /// The per-frame map from depth values to nearness, for normalising only the pixels a
+    /// caller needs (the boxes of a frame's objects) instead of the whole map.
+    pub fn nearness_scale(&self) -> NearnessScale {
+        let kind = self.kind;
+        let (lo, hi) = self
+            .data
+            .iter()
+            .map(|&v| NearnessScale::inverse(kind, v))
+            .filter(|v| v.is_finite())
+            .fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), v| (lo.min(v), hi.max(v)));
+        let range = hi - lo;
+        let range = if range.is_finite() && range > 0.0 { range } else { 0.0 };
+        NearnessScale { kind, lo, range }
     }
 
     /// The value at frame pixel `(x, y)`.
     pub fn at(&self, x: u32, y: u32) -> f32 {
         self.data[(y * self.width + x) as usize]
+    }
+}
+
+/// `n = (inverse depth − min) / (max − min)` of one frame (SPEC §2.2); a constant map gives 0.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct NearnessScale {
+    kind: DepthKind,
+    lo: f32,
+    range: f32,
+}
+
+impl NearnessScale {
+    fn inverse(kind: DepthKind, v: f32) -> f32 {
+        match kind {
+            DepthKind::RelativeInverse => v,
+            DepthKind::Metric => 1.0 / v.max(1e-3),
+        }
+    }
+
+    /// The nearness of one depth value (0 for a non-finite one).
+    pub fn apply(&self, v: f32) -> f32 {
+        let inverse = Self::inverse(self.kind, v);
+        if self.range > 0.0 && inverse.is_finite() {
+            (inverse - self.lo) / self.range
+        } else {
+            0.0
+        }
     }
 }
 
