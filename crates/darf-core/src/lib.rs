@@ -44,6 +44,7 @@ pub mod roadscale;
 pub mod roi;
 pub mod runtime;
 pub mod sink;
+pub mod track;
 #[cfg(feature = "video")]
 pub mod video;
 

@@ -1,0 +1,791 @@
+//! Multi-object tracking, ByteTrack-style, with a range filter per track.
+//!
+//! Each track has a constant-velocity Kalman filter on its box (`kalman.rs`), detections are
+//! matched to the predicted boxes by IoU with an optimal one-to-one assignment (`assign.rs`), and
+//! ByteTrack's second pass gives low-confidence detections to tracks the first pass left over:
+//! a partly occluded object's score drops long before its box goes wrong. Each track also
+//! smooths its distance with a 1-D Kalman filter (`range.rs`), which yields the closing speed and
+//! a time to collision.
+//!
+//! Time is the caller's timestamps, not frame counts: velocities are per second and a dropped
+//! frame simply makes a longer prediction step.
+//!
+//! ```
+//! use darf_core::track::{TrackInput, Tracker, TrackerConfig};
+//! use darf_core::BBox;
+//!
+//! let mut tracker = Tracker::new(TrackerConfig::default());
+//! for frame in 0..20 {
+//!     let t = frame as f64 * 0.1;
+//!     let z = 20.0 - 2.0 * t as f32; // approaching at 2 m/s
+//!     let h = 1500.0 / z; // the box grows as 1 / Z
+//!     let bbox = BBox::new(600.0 - h, 300.0 - h / 2.0, 600.0 + h, 300.0 + h / 2.0);
+//!     let out = tracker.update(t, &[TrackInput { bbox, confidence: 0.9, class_id: 2, distance_m: Some(z) }]);
+//!     // A track is reported once it has been seen `min_hits` (3) frames in a row.
+//!     assert_eq!(out[0].is_some(), frame >= 2);
+//!     if let Some(info) = out[0] {
+//!         assert_eq!(info.track_id, 1);
+//!     }
+//! }
+//! ```
+//!
+//! # Time to collision
+//!
+//! Two estimates of the same quantity exist: the range filter's `Z / (−Ż)`, and the box's scale
+//! change `h / ḣ` (a box's height goes as `1 / Z`, so `ḣ / h = −Ż / Z`). Both are fused as the
+//! *rate* `−Ż / Z`, the inverse TTC, weighted by inverse variance ([`TtcSource::Fused`]): that
+//! rate passes smoothly through zero when an object stops closing, where the TTC itself jumps to
+//! infinity, and its variance follows from each filter's covariance. The range estimate alone is
+//! used when the box filter gives no rate ([`TtcSource::Range`]); the scale alone when the track
+//! has no recent distance ([`TtcSource::Scale`]), e.g. a detector without ranging. A TTC is
+//! reported only while closing: at least [`TrackerConfig::min_closing_speed_mps`] where the
+//! distance is known, else a growth of at least [`TrackerConfig::min_expansion_rate`].
+
+mod assign;
+mod kalman;
+mod range;
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::{Error, Result};
+use crate::geometry::BBox;
+use kalman::BoxFilter;
+use range::RangeFilter;
+
+/// The time step taken when timestamps do not increase (repeated, backwards or not finite):
+/// positive so nothing divides by zero, small enough to leave the state as it was.
+const MIN_DT: f64 = 1e-3;
+
+/// Tracker settings.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct TrackerConfig {
+    /// Detections scoring at least this are matched first, against every confirmed track.
+    pub high_confidence: f32,
+    /// Detections scoring in `[low_confidence, high_confidence)` are matched second, only to
+    /// tracks seen last frame that the first pass left over; lower ones are ignored.
+    pub low_confidence: f32,
+    /// Only unmatched detections scoring at least this start a track, so that a flickering
+    /// false positive rarely does.
+    pub new_track_confidence: f32,
+    /// Least IoU between a predicted box and a detection in the first pass (and for tentative
+    /// tracks).
+    pub match_iou: f32,
+    /// Least IoU in the second, low-confidence pass: stricter, as those detections are less sure.
+    pub low_match_iou: f32,
+    /// Consecutive matched frames a new track needs before it is confirmed and reported.
+    pub min_hits: u32,
+    /// A confirmed track survives up to this many frames in a row without a match...
+    pub max_misses: u32,
+    /// ...and up to this many seconds, whichever ends it first.
+    pub max_age_s: f64,
+    /// Sigma of a measured distance as a fraction of the distance (monocular ranging errs in
+    /// proportion to it).
+    pub range_sigma_rel: f32,
+    /// White-acceleration noise density of the range filter, m/s² per √Hz: how fast the closing
+    /// speed is allowed to change.
+    pub range_accel_sigma: f32,
+    /// Least closing speed, m/s, for a time to collision where the distance is known.
+    pub min_closing_speed_mps: f32,
+    /// Least box growth `ḣ / h`, 1/s, for a time to collision from scale alone (0.01 reports
+    /// TTCs up to 100 s).
+    pub min_expansion_rate: f32,
+    /// Time to collision below which drawing marks an object, s.
+    pub ttc_warning_s: f32,
+}
+
+impl Default for TrackerConfig {
+    fn default() -> Self {
+        TrackerConfig {
+            high_confidence: 0.5,
+            low_confidence: 0.1,
+            new_track_confidence: 0.6,
+            match_iou: 0.2,
+            low_match_iou: 0.5,
+            min_hits: 3,
+            max_misses: 30,
+            max_age_s: 1.0,
+            range_sigma_rel: 0.08,
+            range_accel_sigma: 2.0,
+            min_closing_speed_mps: 0.1,
+            min_expansion_rate: 0.01,
+            ttc_warning_s: 3.0,
+        }
+    }
+}
+
+impl TrackerConfig {
+    /// Checks that every setting is in its range.
+    pub fn validate(&self) -> Result<()> {
+        let unit = [
+            ("high_confidence", self.high_confidence),
+            ("low_confidence", self.low_confidence),
+            ("new_track_confidence", self.new_track_confidence),
+        ];
+        for (name, v) in unit {
+            if !(0.0..=1.0).contains(&v) {
+                return Err(Error::Config(format!("tracker.{name} must be in [0, 1], got {v}")));
+            }
+        }
+        if self.low_confidence > self.high_confidence {
+            return Err(Error::Config(format!(
+                "tracker.low_confidence ({}) must not exceed tracker.high_confidence ({})",
+                self.low_confidence, self.high_confidence
+            )));
+        }
+        for (name, v) in [("match_iou", self.match_iou), ("low_match_iou", self.low_match_iou)] {
+            if !(v > 0.0 && v <= 1.0) {
+                return Err(Error::Config(format!("tracker.{name} must be in (0, 1], got {v}")));
+            }
+        }
+        if self.min_hits == 0 {
+            return Err(Error::Config("tracker.min_hits must be at least 1".into()));
+        }
+        if !(self.max_age_s.is_finite() && self.max_age_s > 0.0) {
+            return Err(Error::Config(format!("tracker.max_age_s must be positive, got {}", self.max_age_s)));
+        }
+        let positive = [
+            ("range_sigma_rel", self.range_sigma_rel),
+            ("range_accel_sigma", self.range_accel_sigma),
+            ("ttc_warning_s", self.ttc_warning_s),
+        ];
+        for (name, v) in positive {
+            if !(v.is_finite() && v > 0.0) {
+                return Err(Error::Config(format!("tracker.{name} must be positive, got {v}")));
+            }
+        }
+        for (name, v) in [("min_closing_speed_mps", self.min_closing_speed_mps), ("min_expansion_rate", self.min_expansion_rate)]
+        {
+            if !(v.is_finite() && v >= 0.0) {
+                return Err(Error::Config(format!("tracker.{name} must be finite and not negative, got {v}")));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// One detection to track.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct TrackInput {
+    pub bbox: BBox,
+    pub confidence: f32,
+    /// Only detections of a track's class are matched to it.
+    pub class_id: usize,
+    /// Measured distance, m, when ranging gave one.
+    pub distance_m: Option<f32>,
+}
+
+/// Which estimate gave a time to collision (see the [module docs](self#time-to-collision)).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum TtcSource {
+    /// The range filter's distance over closing speed.
+    Range,
+    /// The box's growth rate.
+    Scale,
+    /// Both, weighted by inverse variance.
+    Fused,
+}
+
+/// What the tracker says about one detection.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct TrackInfo {
+    /// Stable for the object's life, from 1, never reused by this tracker.
+    pub track_id: u64,
+    /// Smoothed distance, m.
+    pub distance_m: Option<f32>,
+    /// `−dZ/dt`, m/s: positive when approaching the camera.
+    pub closing_speed_mps: Option<f32>,
+    /// Time to collision, s, only while closing.
+    pub ttc_s: Option<f32>,
+    /// What `ttc_s` came from; `Some` exactly when it is.
+    pub ttc_source: Option<TtcSource>,
+}
+
+/// A confirmed track, as [`Tracker::tracks`] shows it.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct TrackView {
+    pub track_id: u64,
+    pub class_id: usize,
+    /// The filter's box: the match's correction, or the prediction when it was missed.
+    pub bbox: BBox,
+    /// Frames in a row without a match.
+    pub misses: u32,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Status {
+    /// Not yet `min_hits` frames in a row: no id, not reported, dropped at its first miss.
+    Tentative,
+    /// Confirmed and matched last frame.
+    Tracked,
+    /// Confirmed, missed last frame.
+    Lost,
+}
+
+#[derive(Debug, Clone)]
+struct Track {
+    /// 0 while tentative.
+    id: u64,
+    class_id: usize,
+    status: Status,
+    kf: BoxFilter,
+    range: Option<RangeFilter>,
+    /// Matched frames in a row.
+    hits: u32,
+    /// Missed frames in a row.
+    misses: u32,
+    /// Seconds since the last match.
+    since_update: f64,
+}
+
+impl Track {
+    fn new(det: &TrackInput, config: &TrackerConfig) -> Option<Self> {
+        Some(Track {
+            id: 0,
+            class_id: det.class_id,
+            status: Status::Tentative,
+            kf: BoxFilter::new(&det.bbox)?,
+            range: det.distance_m.and_then(|z| RangeFilter::new(z, config.range_sigma_rel)),
+            hits: 1,
+            misses: 0,
+            since_update: 0.0,
+        })
+    }
+
+    fn predict(&mut self, dt: f64, config: &TrackerConfig) {
+        self.kf.predict(dt, self.status == Status::Lost);
+        if let Some(range) = &mut self.range {
+            range.predict(dt, config.range_accel_sigma);
+        }
+        // A distance unmeasured this long is only a guess: forget it and start afresh.
+        if self.range.as_ref().is_some_and(|r| r.since_update() > config.max_age_s) {
+            self.range = None;
+        }
+        self.since_update += dt;
+    }
+
+    fn hit(&mut self, det: &TrackInput, config: &TrackerConfig) {
+        self.kf.update(&det.bbox);
+        if let Some(z) = det.distance_m {
+            match &mut self.range {
+                Some(range) => range.update(z, config.range_sigma_rel),
+                None => self.range = RangeFilter::new(z, config.range_sigma_rel),
+            }
+        }
+        self.hits += 1;
+        self.misses = 0;
+        self.since_update = 0.0;
+        if self.status == Status::Lost {
+            self.status = Status::Tracked;
+        }
+    }
+
+    fn miss(&mut self) {
+        self.hits = 0;
+        self.misses += 1;
+        if self.status == Status::Tracked {
+            self.status = Status::Lost;
+        }
+    }
+
+    fn confirm_if_due(&mut self, min_hits: u32, next_id: &mut u64) {
+        if self.status == Status::Tentative && self.hits >= min_hits {
+            self.status = Status::Tracked;
+            self.id = *next_id;
+            *next_id += 1;
+        }
+    }
+
+    /// After a frame's matching: a tentative track dies at its first miss, a confirmed one after
+    /// `max_misses` (`max_age_s` is checked before matching, see [`Tracker::update`]).
+    fn alive(&self, config: &TrackerConfig) -> bool {
+        match self.status {
+            Status::Tentative => self.misses == 0,
+            _ => self.misses <= config.max_misses,
+        }
+    }
+
+    fn info(&self, config: &TrackerConfig) -> Option<TrackInfo> {
+        if self.status == Status::Tentative {
+            return None;
+        }
+        let finite = |v: f64| Some(v as f32).filter(|v| v.is_finite());
+        let ttc = self.ttc(config);
+        Some(TrackInfo {
+            track_id: self.id,
+            distance_m: self.range.as_ref().and_then(|r| finite(r.distance())),
+            closing_speed_mps: self.range.as_ref().and_then(RangeFilter::closing_speed).and_then(finite),
+            ttc_s: ttc.map(|(t, _)| t),
+            ttc_source: ttc.map(|(_, s)| s),
+        })
+    }
+
+    /// Time to collision and where it came from (see the module docs).
+    fn ttc(&self, config: &TrackerConfig) -> Option<(f32, TtcSource)> {
+        let range_rate = self.range.as_ref().and_then(RangeFilter::closing_rate);
+        let scale_rate = self.kf.expansion_rate();
+        let (rate, source) = match (range_rate, scale_rate) {
+            (Some((r, var_r)), Some((s, var_s))) => {
+                let (wr, ws) = (1.0 / var_r.max(1e-12), 1.0 / var_s.max(1e-12));
+                ((r * wr + s * ws) / (wr + ws), TtcSource::Fused)
+            }
+            (Some((r, _)), None) => (r, TtcSource::Range),
+            (None, Some((s, _))) => (s, TtcSource::Scale),
+            (None, None) => return None,
+        };
+        let closing = match self.range.as_ref().map(RangeFilter::distance) {
+            Some(z) => rate * z >= f64::from(config.min_closing_speed_mps),
+            None => rate >= f64::from(config.min_expansion_rate),
+        };
+        let ttc = (1.0 / rate) as f32;
+        (closing && rate > 0.0 && ttc.is_finite()).then_some((ttc, source))
+    }
+}
+
+/// The tracker of one stream.
+#[derive(Debug, Clone)]
+pub struct Tracker {
+    config: TrackerConfig,
+    tracks: Vec<Track>,
+    next_id: u64,
+    last_timestamp: Option<f64>,
+}
+
+impl Tracker {
+    /// A tracker with no tracks. It takes the configuration as given: check it with
+    /// [`TrackerConfig::validate`] first.
+    pub fn new(config: TrackerConfig) -> Self {
+        Tracker { config, tracks: Vec::new(), next_id: 1, last_timestamp: None }
+    }
+
+    pub fn config(&self) -> &TrackerConfig {
+        &self.config
+    }
+
+    /// One frame: returns one entry per input detection, in input order: `Some` for detections
+    /// matched to a confirmed track (or confirming one this frame), `None` otherwise.
+    ///
+    /// Detections with a non-finite or empty box are ignored, as are non-finite or non-positive
+    /// distances (the box is still tracked).
+    pub fn update(&mut self, timestamp_s: f64, detections: &[TrackInput]) -> Vec<Option<TrackInfo>> {
+        let dt = self.step(timestamp_s);
+        let Tracker { config, tracks, next_id, .. } = self;
+        for track in tracks.iter_mut() {
+            track.predict(dt, config);
+        }
+        // Unmatched for longer than max_age_s, a track's prediction is a guess: drop it before
+        // matching, so that a stream that stalls does not revive stale tracks either.
+        tracks.retain(|t| t.since_update <= config.max_age_s);
+        let predicted: Vec<BBox> = tracks.iter().map(|t| t.kf.bbox()).collect();
+
+        let usable = |d: &TrackInput| kalman::is_measurable(&d.bbox);
+        let high: Vec<usize> = (0..detections.len())
+            .filter(|&i| usable(&detections[i]) && detections[i].confidence >= config.high_confidence)
+            .collect();
+        let low: Vec<usize> = (0..detections.len())
+            .filter(|&i| {
+                let c = detections[i].confidence;
+                usable(&detections[i]) && c >= config.low_confidence && c < config.high_confidence
+            })
+            .collect();
+
+        // (track, detection) pairs, each optimal among the given tracks and detections.
+        let associate = |track_ids: &[usize], det_ids: &[usize], min_iou: f32| -> Vec<(usize, usize)> {
+            let pairs = assign::assign(track_ids.len(), det_ids.len(), |r, c| {
+                let (t, d) = (track_ids[r], &detections[det_ids[c]]);
+                let iou = predicted[t].iou(&d.bbox);
+                (tracks[t].class_id == d.class_id && iou >= min_iou).then_some(iou)
+            });
+            pairs.into_iter().map(|(r, c)| (track_ids[r], det_ids[c])).collect()
+        };
+        // det_track[d]: the track detection d went to.
+        let mut det_track: Vec<Option<usize>> = vec![None; detections.len()];
+        let mut track_hit = vec![false; tracks.len()];
+        let confirmed: Vec<usize> = (0..tracks.len()).filter(|&t| tracks[t].status != Status::Tentative).collect();
+        let tentative: Vec<usize> = (0..tracks.len()).filter(|&t| tracks[t].status == Status::Tentative).collect();
+        // ByteTrack: high detections against every confirmed track, lost ones included...
+        for (t, d) in associate(&confirmed, &high, config.match_iou) {
+            det_track[d] = Some(t);
+            track_hit[t] = true;
+        }
+        // ...low ones against the tracks seen last frame that are still unmatched...
+        let tracked_left: Vec<usize> =
+            confirmed.iter().copied().filter(|&t| tracks[t].status == Status::Tracked && !track_hit[t]).collect();
+        for (t, d) in associate(&tracked_left, &low, config.low_match_iou) {
+            det_track[d] = Some(t);
+            track_hit[t] = true;
+        }
+        // ...then tentative tracks against the high detections still free.
+        let high_left: Vec<usize> = high.iter().copied().filter(|&d| det_track[d].is_none()).collect();
+        for (t, d) in associate(&tentative, &high_left, config.match_iou) {
+            det_track[d] = Some(t);
+            track_hit[t] = true;
+        }
+
+        for (d, t) in det_track.iter().enumerate() {
+            if let Some(t) = *t {
+                tracks[t].hit(&detections[d], config);
+            }
+        }
+        for (track, _) in tracks.iter_mut().zip(&track_hit).filter(|(_, &hit)| !hit) {
+            track.miss();
+        }
+        for &d in &high {
+            if det_track[d].is_none() && detections[d].confidence >= config.new_track_confidence {
+                if let Some(track) = Track::new(&detections[d], config) {
+                    det_track[d] = Some(tracks.len());
+                    tracks.push(track);
+                }
+            }
+        }
+        for track in tracks.iter_mut() {
+            track.confirm_if_due(config.min_hits, next_id);
+        }
+
+        let out = det_track.iter().map(|t| t.and_then(|t| tracks[t].info(config))).collect();
+        tracks.retain(|t| t.alive(config));
+        out
+    }
+
+    /// Drops every track and the clock. Ids go on from where they were, so an id is never
+    /// reused by this tracker; a new stream that wants ids from 1 takes a new tracker.
+    pub fn reset(&mut self) {
+        self.tracks.clear();
+        self.last_timestamp = None;
+    }
+
+    /// Confirmed tracks currently alive (for drawing predicted boxes, debugging).
+    pub fn tracks(&self) -> impl Iterator<Item = TrackView> + '_ {
+        self.tracks.iter().filter(|t| t.status != Status::Tentative).map(|t| TrackView {
+            track_id: t.id,
+            class_id: t.class_id,
+            bbox: t.kf.bbox(),
+            misses: t.misses,
+        })
+    }
+
+    /// The time since the previous frame, [`MIN_DT`] when timestamps do not increase.
+    fn step(&mut self, timestamp_s: f64) -> f64 {
+        let dt = match self.last_timestamp {
+            Some(last) if (timestamp_s - last).is_finite() && timestamp_s - last > MIN_DT => timestamp_s - last,
+            _ => MIN_DT,
+        };
+        if timestamp_s.is_finite() {
+            self.last_timestamp = Some(timestamp_s);
+        }
+        dt
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const FPS: f64 = 10.0;
+    /// Focal length × object height, px·m: a 1.5 m tall object is 1500 / Z px tall.
+    const FH: f32 = 1500.0;
+
+    /// A car-shaped box at `(cx, cy)`, `h` px tall.
+    fn car(cx: f32, cy: f32, h: f32, confidence: f32, distance_m: Option<f32>) -> TrackInput {
+        let w = 1.6 * h;
+        TrackInput {
+            bbox: BBox::new(cx - w / 2.0, cy - h / 2.0, cx + w / 2.0, cy + h / 2.0),
+            confidence,
+            class_id: 2,
+            distance_m,
+        }
+    }
+
+    /// An object at `z(t)` metres straight ahead, its box `FH / Z` tall.
+    fn ahead(z: f32, ranged: bool) -> TrackInput {
+        car(640.0, 360.0, FH / z, 0.9, ranged.then_some(z))
+    }
+
+    /// Deterministic noise in `[-1, 1)`.
+    struct Lcg(u64);
+    impl Lcg {
+        fn next(&mut self) -> f32 {
+            self.0 = self.0.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            ((self.0 >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
+        }
+    }
+
+    fn only(out: &[Option<TrackInfo>]) -> TrackInfo {
+        assert_eq!(out.len(), 1);
+        out[0].expect("the detection is tracked")
+    }
+
+    #[test]
+    fn approaching_object_gives_speed_and_ttc() {
+        let (z0, v) = (30.0f32, 5.0f32);
+        let mut ranged = Tracker::new(TrackerConfig::default());
+        let mut unranged = Tracker::new(TrackerConfig::default());
+        for k in 0..=40 {
+            let t = k as f64 / FPS;
+            let z = z0 - v * t as f32;
+            let a = ranged.update(t, &[ahead(z, true)]);
+            let b = unranged.update(t, &[ahead(z, false)]);
+            if k < 2 {
+                assert_eq!((a[0], b[0]), (None, None));
+                continue;
+            }
+            let (a, b) = (only(&a), only(&b));
+            assert_eq!((a.track_id, b.track_id), (1, 1));
+            assert_eq!(b.distance_m, None);
+            if t < 1.5 {
+                continue;
+            }
+            let truth = z / v;
+            let closing = a.closing_speed_mps.unwrap();
+            assert!((closing - v).abs() < 0.2, "t {t}: closing {closing}");
+            assert!((a.distance_m.unwrap() - z).abs() < 0.1);
+            let track = &ranged.tracks[0];
+            let (rate, _) = track.range.as_ref().unwrap().closing_rate().unwrap();
+            let range_ttc = 1.0 / rate as f32;
+            assert!((range_ttc / truth - 1.0).abs() < 0.10, "t {t}: range TTC {range_ttc} vs {truth}");
+            assert_eq!(a.ttc_source, Some(TtcSource::Fused));
+            let fused = a.ttc_s.unwrap();
+            assert!((fused / truth - 1.0).abs() < 0.10, "t {t}: fused TTC {fused} vs {truth}");
+            assert_eq!(b.ttc_source, Some(TtcSource::Scale));
+            let scale = b.ttc_s.unwrap();
+            assert!((scale / truth - 1.0).abs() < 0.15, "t {t}: scale TTC {scale} vs {truth}");
+        }
+    }
+
+    #[test]
+    fn receding_object_has_no_ttc() {
+        let mut ranged = Tracker::new(TrackerConfig::default());
+        let mut unranged = Tracker::new(TrackerConfig::default());
+        for k in 0..30 {
+            let t = k as f64 / FPS;
+            let z = 10.0 + 4.0 * t as f32;
+            let (a, b) = (ranged.update(t, &[ahead(z, true)]), unranged.update(t, &[ahead(z, false)]));
+            if t >= 1.0 {
+                let (a, b) = (only(&a), only(&b));
+                assert!(a.closing_speed_mps.unwrap() < -3.5, "{a:?}");
+                assert_eq!((a.ttc_s, a.ttc_source), (None, None));
+                assert_eq!((b.ttc_s, b.ttc_source), (None, None));
+            }
+        }
+    }
+
+    #[test]
+    fn stationary_object_has_no_ttc() {
+        // A stationary object at a known distance: neither estimate is closing.
+        let mut tracker = Tracker::new(TrackerConfig::default());
+        for k in 0..20 {
+            let info = tracker.update(k as f64 / FPS, &[ahead(15.0, true)]);
+            if k >= 2 {
+                let info = only(&info);
+                assert!((info.distance_m.unwrap() - 15.0).abs() < 1e-3);
+                assert!(info.closing_speed_mps.unwrap().abs() < 1e-3);
+                assert_eq!(info.ttc_s, None);
+            }
+        }
+    }
+
+    #[test]
+    fn smoothed_distance_beats_noisy_measurements() {
+        let mut tracker = Tracker::new(TrackerConfig::default());
+        let mut noise = Lcg(7);
+        let (mut raw_sq, mut smooth_sq, mut n) = (0.0f64, 0.0f64, 0);
+        for k in 0..80 {
+            let t = k as f64 / FPS;
+            let z = 40.0 - 3.0 * t as f32;
+            let measured = z * (1.0 + 0.08 * noise.next());
+            let info = tracker.update(t, &[car(640.0, 360.0, FH / z, 0.9, Some(measured))]);
+            if k >= 10 {
+                let smoothed = only(&info).distance_m.unwrap();
+                raw_sq += f64::from(measured - z).powi(2);
+                smooth_sq += f64::from(smoothed - z).powi(2);
+                n += 1;
+            }
+        }
+        let (raw, smooth) = ((raw_sq / n as f64).sqrt(), (smooth_sq / n as f64).sqrt());
+        assert!(smooth < 0.6 * raw, "RMS error smoothed {smooth} vs raw {raw}");
+    }
+
+    /// A box moving right at 40 px/s, shown except in frames `gap`.
+    fn run_with_gap(tracker: &mut Tracker, frames: usize, gap: std::ops::Range<usize>) -> Vec<Option<u64>> {
+        (0..frames)
+            .map(|k| {
+                let t = k as f64 / FPS;
+                let det = car(200.0 + 40.0 * t as f32, 300.0, 60.0, 0.9, Some(12.0));
+                let dets = if gap.contains(&k) { vec![] } else { vec![det] };
+                tracker.update(t, &dets).first().copied().flatten().map(|i| i.track_id)
+            })
+            .collect()
+    }
+
+    #[test]
+    fn short_occlusion_keeps_the_id() {
+        let mut tracker = Tracker::new(TrackerConfig::default());
+        let ids = run_with_gap(&mut tracker, 30, 10..15);
+        assert!(ids[2..10].iter().chain(&ids[15..]).all(|&id| id == Some(1)), "{ids:?}");
+        assert!(ids[10..15].iter().all(Option::is_none));
+    }
+
+    #[test]
+    fn long_occlusion_gives_a_new_id() {
+        // Gone 1.2 s > max_age_s.
+        let mut tracker = Tracker::new(TrackerConfig::default());
+        let ids = run_with_gap(&mut tracker, 40, 10..22);
+        assert_eq!(ids[9], Some(1));
+        assert_eq!(&ids[22..24], &[None, None], "a new track must be confirmed again");
+        assert!(ids[24..].iter().all(|&id| id == Some(2)), "{ids:?}");
+        // Gone 4 frames > max_misses = 3, well within max_age_s.
+        let config = TrackerConfig { max_misses: 3, max_age_s: 10.0, ..TrackerConfig::default() };
+        let mut tracker = Tracker::new(config);
+        let ids = run_with_gap(&mut tracker, 30, 10..14);
+        assert!(ids[16..].iter().all(|&id| id == Some(2)), "{ids:?}");
+        let ids = run_with_gap(&mut tracker, 30, 10..13);
+        assert!(ids[2..10].iter().chain(&ids[13..]).all(|&id| id == Some(3)), "ids go on, never reused: {ids:?}");
+        // A stream that stalls 2 s > max_age_s: a stationary object is not revived either.
+        let mut tracker = Tracker::new(TrackerConfig::default());
+        let det = car(300.0, 300.0, 60.0, 0.9, None);
+        let ids: Vec<_> =
+            [0.0, 0.1, 0.2, 2.2, 2.3, 2.4].iter().map(|&t| tracker.update(t, &[det])[0].map(|i| i.track_id)).collect();
+        assert_eq!(ids, [None, None, Some(1), None, None, Some(2)]);
+    }
+
+    #[test]
+    fn crossing_objects_keep_their_ids() {
+        let mut tracker = Tracker::new(TrackerConfig::default());
+        let mut first = None;
+        for k in 0..40 {
+            let t = k as f32 / FPS as f32;
+            // Two cars passing each other, one a little nearer (larger, lower).
+            let left = car(300.0 + 150.0 * t, 300.0, 80.0, 0.9, Some(15.0));
+            let right = car(900.0 - 150.0 * t, 320.0, 95.0, 0.8, Some(13.0));
+            let out = tracker.update(f64::from(t), &[left, right]);
+            if k >= 2 {
+                let ids = (out[0].unwrap().track_id, out[1].unwrap().track_id);
+                assert_ne!(ids.0, ids.1);
+                assert_eq!(*first.get_or_insert(ids), ids, "frame {k}");
+            }
+        }
+    }
+
+    #[test]
+    fn dropped_frames_widen_the_step() {
+        // 0.1 s steps with a 0.5 s hole, the object approaching at 4 m/s and moving across.
+        let times: Vec<f64> = (0..30).map(|k| k as f64 * 0.1).filter(|t| !(1.55..2.0).contains(t)).collect();
+        let mut tracker = Tracker::new(TrackerConfig::default());
+        for &t in &times {
+            let z = 30.0 - 4.0 * t as f32;
+            let info = tracker.update(t, &[car(300.0 + 50.0 * t as f32, 360.0, FH / z, 0.9, Some(z))]);
+            if t > 1.0 {
+                let info = only(&info);
+                assert_eq!(info.track_id, 1);
+                let closing = info.closing_speed_mps.unwrap();
+                assert!((closing - 4.0).abs() < 0.2, "t {t}: closing {closing}");
+                assert!((info.ttc_s.unwrap() / (z / 4.0) - 1.0).abs() < 0.1, "t {t}: {info:?}");
+            }
+        }
+        let view = tracker.tracks().next().unwrap();
+        let (cx, _) = view.bbox.centre();
+        assert!((cx - (300.0 + 50.0 * 2.9)).abs() < 2.0, "{view:?}");
+    }
+
+    #[test]
+    fn low_confidence_detections_keep_a_track() {
+        let mut tracker = Tracker::new(TrackerConfig::default());
+        for k in 0..30 {
+            let t = k as f64 / FPS;
+            let confidence = if (10..15).contains(&k) { 0.3 } else { 0.9 };
+            let info = tracker.update(t, &[car(400.0 + 30.0 * t as f32, 300.0, 70.0, confidence, None)]);
+            if k >= 2 {
+                assert_eq!(only(&info).track_id, 1, "frame {k}");
+                assert_eq!(tracker.tracks().next().unwrap().misses, 0);
+            }
+        }
+        // A low-confidence detection never starts a track, nor one between high and new-track.
+        let mut tracker = Tracker::new(TrackerConfig::default());
+        for k in 0..10 {
+            let out = tracker.update(k as f64 / FPS, &[car(100.0, 100.0, 50.0, 0.3, None), car(500.0, 100.0, 50.0, 0.55, None)]);
+            assert_eq!(out, vec![None, None]);
+        }
+        assert_eq!(tracker.tracks().count(), 0);
+    }
+
+    #[test]
+    fn birth_needs_min_hits_in_a_row() {
+        let config = TrackerConfig { min_hits: 4, ..TrackerConfig::default() };
+        let mut tracker = Tracker::new(config);
+        let det = car(300.0, 300.0, 60.0, 0.9, None);
+        // Three hits, a miss: the tentative track is dropped and nothing is reported.
+        for k in 0..3 {
+            assert_eq!(tracker.update(k as f64 / FPS, &[det]), vec![None]);
+        }
+        assert_eq!(tracker.update(0.3, &[]), vec![]);
+        let reported: Vec<bool> = (4..10).map(|k| tracker.update(k as f64 / FPS, &[det])[0].is_some()).collect();
+        assert_eq!(reported, [false, false, false, true, true, true]);
+        assert_eq!(tracker.tracks().map(|v| v.track_id).collect::<Vec<_>>(), [1]);
+        // min_hits 1 reports at once.
+        let mut tracker = Tracker::new(TrackerConfig { min_hits: 1, ..TrackerConfig::default() });
+        assert_eq!(tracker.update(0.0, &[det])[0].map(|i| i.track_id), Some(1));
+    }
+
+    #[test]
+    fn classes_are_not_mixed() {
+        let mut tracker = Tracker::new(TrackerConfig::default());
+        let car_det = car(300.0, 300.0, 60.0, 0.9, None);
+        let person = TrackInput { class_id: 0, ..car_det };
+        for k in 0..5 {
+            tracker.update(k as f64 / FPS, &[car_det]);
+        }
+        let out = tracker.update(0.5, &[person]);
+        assert_eq!(out, vec![None]);
+        assert_eq!(tracker.tracks().next().map(|v| (v.class_id, v.misses)), Some((2, 1)));
+    }
+
+    #[test]
+    fn bad_timestamps_and_values_do_not_poison_the_filters() {
+        let mut tracker = Tracker::new(TrackerConfig::default());
+        let times = [0.0, 0.1, 0.2, 0.2, 0.15, f64::NAN, 0.3, f64::INFINITY, 0.4, 0.5];
+        for (k, &t) in times.iter().enumerate() {
+            let mut dets = vec![car(300.0, 300.0, 60.0, 0.9, Some(if k % 3 == 0 { f32::NAN } else { 10.0 }))];
+            dets.push(car(f32::NAN, 300.0, 60.0, 0.9, Some(10.0)));
+            dets.push(TrackInput { bbox: BBox::new(0.0, 0.0, 0.0, 50.0), ..dets[0] });
+            dets.push(TrackInput { confidence: f32::NAN, ..dets[0] });
+            let out = tracker.update(t, &dets);
+            assert_eq!(out[1..], [None, None, None]);
+            if k >= 2 {
+                let info = out[0].unwrap();
+                assert_eq!(info.track_id, 1);
+                assert!((info.distance_m.unwrap() - 10.0).abs() < 1e-3, "{info:?}");
+                assert!(info.closing_speed_mps.unwrap().is_finite());
+            }
+        }
+        let view = tracker.tracks().next().unwrap();
+        assert!((view.bbox.height() - 60.0).abs() < 0.1, "{view:?}");
+        tracker.reset();
+        assert_eq!(tracker.tracks().count(), 0);
+        let ids: Vec<_> = (0..3).map(|k| tracker.update(k as f64, &[car(300.0, 300.0, 60.0, 0.9, None)])[0]).collect();
+        assert_eq!(ids[2].map(|i| i.track_id), Some(2));
+    }
+
+    #[test]
+    fn config_validates_and_round_trips() {
+        let config = TrackerConfig::default();
+        config.validate().unwrap();
+        let bad = [
+            TrackerConfig { low_confidence: 0.7, ..config.clone() },
+            TrackerConfig { match_iou: 0.0, ..config.clone() },
+            TrackerConfig { min_hits: 0, ..config.clone() },
+            TrackerConfig { max_age_s: f64::NAN, ..config.clone() },
+            TrackerConfig { range_sigma_rel: -0.1, ..config.clone() },
+            TrackerConfig { high_confidence: 1.5, ..config.clone() },
+        ];
+        for c in bad {
+            assert!(matches!(c.validate(), Err(Error::Config(_))), "{c:?}");
+        }
+        let json = serde_json::to_string(&config).unwrap();
+        assert_eq!(serde_json::from_str::<TrackerConfig>(&json).unwrap(), config);
+        let partial: TrackerConfig = serde_json::from_str(r#"{"min_hits": 5}"#).unwrap();
+        assert_eq!(partial.min_hits, 5);
+        assert!(serde_json::from_str::<TrackerConfig>(r#"{"min_hit": 5}"#).is_err());
+        assert_eq!(serde_json::to_string(&TtcSource::Fused).unwrap(), r#""fused""#);
+    }
+}

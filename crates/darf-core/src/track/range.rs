@@ -1,0 +1,129 @@
+//! A 1-D constant-velocity Kalman filter on an object's distance.
+//!
+//! State `[Z, Ż]` in metres and metres per second. Monocular ranging errs in proportion to the
+//! distance, so the measurement sigma is `sigma_rel · Z`, taken at the predicted `Z` rather than
+//! the measured one (scaling by the measurement would trust short readings more and bias the
+//! estimate low). Process noise is continuous white acceleration of density `accel_sigma²`,
+//! which composes exactly over any time step: one 0.5 s step equals five 0.1 s steps.
+
+use nalgebra::{Matrix2, RowVector2, Vector2};
+
+/// Sigma of the unknown initial rate of change, m/s: road traffic closes at up to tens of m/s.
+const INITIAL_SPEED_SIGMA: f64 = 10.0;
+
+#[derive(Debug, Clone)]
+pub(super) struct RangeFilter {
+    x: Vector2<f64>,
+    p: Matrix2<f64>,
+    /// Measurements taken; one gives a distance, two a rate.
+    updates: u32,
+    /// Seconds since the last measurement.
+    since_update: f64,
+}
+
+/// A distance [`RangeFilter`] can take: finite and positive.
+fn usable(z: f32) -> Option<f64> {
+    (z.is_finite() && z > 0.0).then_some(f64::from(z))
+}
+
+impl RangeFilter {
+    /// A filter at `z` metres, rate unknown; `None` for an unusable distance.
+    pub(super) fn new(z: f32, sigma_rel: f32) -> Option<Self> {
+        let z = usable(z)?;
+        let sz = f64::from(sigma_rel) * z;
+        Some(RangeFilter {
+            x: Vector2::new(z, 0.0),
+            p: Matrix2::new(sz * sz, 0.0, 0.0, INITIAL_SPEED_SIGMA * INITIAL_SPEED_SIGMA),
+            updates: 1,
+            since_update: 0.0,
+        })
+    }
+
+    pub(super) fn predict(&mut self, dt: f64, accel_sigma: f32) {
+        let f = Matrix2::new(1.0, dt, 0.0, 1.0);
+        let q = f64::from(accel_sigma).powi(2);
+        let noise = Matrix2::new(dt.powi(3) / 3.0, dt * dt / 2.0, dt * dt / 2.0, dt) * q;
+        self.x = f * self.x;
+        self.p = f * self.p * f.transpose() + noise;
+        self.since_update += dt;
+    }
+
+    /// Corrects with a measured distance; an unusable one is skipped.
+    pub(super) fn update(&mut self, z: f32, sigma_rel: f32) {
+        let Some(z) = usable(z) else { return };
+        let scale = if self.x[0] > 0.0 { self.x[0] } else { z };
+        let sz = f64::from(sigma_rel) * scale;
+        let s = self.p[(0, 0)] + sz * sz;
+        if !s.is_finite() || s <= 0.0 {
+            return;
+        }
+        let gain = self.p.column(0) / s;
+        let x = self.x + gain * (z - self.x[0]);
+        let p = self.p - gain * self.p.row(0);
+        if x.iter().chain(p.iter()).all(|v| v.is_finite()) {
+            self.x = x;
+            self.p = (p + p.transpose()) * 0.5;
+            self.updates += 1;
+            self.since_update = 0.0;
+        }
+    }
+
+    /// Smoothed distance, m.
+    pub(super) fn distance(&self) -> f64 {
+        self.x[0]
+    }
+
+    /// `−Ż`, m/s, positive when approaching; `None` until two measurements fix a rate.
+    pub(super) fn closing_speed(&self) -> Option<f64> {
+        (self.updates >= 2).then_some(-self.x[1])
+    }
+
+    /// `−Ż / Z` (1/s), the inverse time to collision, and its variance; `None` until two
+    /// measurements or for a non-positive distance.
+    pub(super) fn closing_rate(&self) -> Option<(f64, f64)> {
+        let (z, v) = (self.x[0], self.x[1]);
+        if self.updates < 2 || !z.is_finite() || z <= 0.0 {
+            return None;
+        }
+        // First-order propagation with the Jacobian [∂/∂Z, ∂/∂Ż] = [Ż/Z², −1/Z].
+        let j = RowVector2::new(v / (z * z), -1.0 / z);
+        let var = (j * self.p * j.transpose())[0];
+        let rate = -v / z;
+        (rate.is_finite() && var.is_finite()).then_some((rate, var.max(0.0)))
+    }
+
+    pub(super) fn since_update(&self) -> f64 {
+        self.since_update
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn recovers_a_constant_closing_speed() {
+        let mut f = RangeFilter::new(40.0, 0.08).unwrap();
+        for k in 1..=40 {
+            f.predict(0.1, 1.0);
+            f.update(40.0 - 5.0 * 0.1 * k as f32, 0.08);
+        }
+        assert!((f.closing_speed().unwrap() - 5.0).abs() < 0.05);
+        assert!((f.distance() - 20.0).abs() < 0.05);
+        let (rate, var) = f.closing_rate().unwrap();
+        assert!((1.0 / rate - 4.0).abs() < 0.1 && var > 0.0);
+    }
+
+    #[test]
+    fn skips_unusable_distances() {
+        assert!(RangeFilter::new(f32::NAN, 0.08).is_none());
+        let mut f = RangeFilter::new(10.0, 0.08).unwrap();
+        for z in [f32::NAN, f32::INFINITY, -3.0, 0.0] {
+            f.predict(0.1, 1.0);
+            f.update(z, 0.08);
+        }
+        assert_eq!(f.distance(), 10.0);
+        assert_eq!(f.closing_speed(), None);
+        assert!((f.since_update() - 0.4).abs() < 1e-9);
+    }
+}
