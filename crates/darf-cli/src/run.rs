@@ -16,6 +16,7 @@ use std::time::{Duration, Instant};
 use anyhow::{bail, Context, Result};
 use clap::Args;
 use darf_core::sink::{FailedFrame, FrameSink, ImageDirSink, JsonlSink, McapSink};
+use darf_core::track::Tracker;
 use darf_core::{DepthStage, DetectStage, FrameDepth, FrameOptions, FrameOutput, FrameResult, Pipeline};
 use image::RgbImage;
 use indicatif::ProgressStyle;
@@ -129,13 +130,19 @@ pub fn run(args: RunArgs) -> Result<ExitCode> {
     // Open the source first, so a bad input is refused before models load.
     let (info, items) = source::open(&input, selection, timeout, stop.clone())?;
     let pipeline = Pipeline::new(&config).context("loading models")?;
-    let mut sinks = open_sinks(&args, &info)?;
+    let mut sinks = open_sinks(&args, &info, config.tracker.ttc_warning_s)?;
+    // Objects are followed across the frames of a video, not across unrelated images.
+    let mut tracker = (config.tracker.enabled && info.is_video).then(|| Tracker::new(config.tracker.clone()));
+    let frame_s = 1.0 / info.fps.unwrap_or(1.0);
 
     let expected = info.frames.map(|n| selection.count(n));
     let progress = Progress::new(&args, &info, expected);
     let started = Instant::now();
     let mut summary = Summary::default();
-    let mut write = |done: Done| -> Result<()> {
+    let mut write = |mut done: Done| -> Result<()> {
+        if let (Some(tracker), Ok((_, output))) = (tracker.as_mut(), done.outcome.as_mut()) {
+            tracker.track_result(&mut output.result, done.index as f64 * frame_s);
+        }
         summary.add(&done);
         match &done.outcome {
             Ok((image, output)) => {
@@ -192,7 +199,7 @@ pub fn run(args: RunArgs) -> Result<ExitCode> {
     }
 }
 
-fn open_sinks(args: &RunArgs, info: &SourceInfo) -> Result<Vec<Box<dyn FrameSink>>> {
+fn open_sinks(args: &RunArgs, info: &SourceInfo, ttc_warning_s: f32) -> Result<Vec<Box<dyn FrameSink>>> {
     // Output files may name folders that do not exist yet.
     let files = [args.jsonl.as_deref().filter(|p| *p != "-").map(PathBuf::from), args.mcap.clone(), args.out_video.clone()];
     for parent in files.iter().flatten().filter_map(|p| p.parent()).filter(|p| !p.as_os_str().is_empty()) {
@@ -203,25 +210,25 @@ fn open_sinks(args: &RunArgs, info: &SourceInfo) -> Result<Vec<Box<dyn FrameSink
         sinks.push(Box::new(JsonlSink::create(path)?));
     }
     if let Some(path) = &args.mcap {
-        sinks.push(Box::new(McapSink::create(path)?));
+        sinks.push(Box::new(McapSink::create(path)?.with_ttc_warning(ttc_warning_s)));
     }
     if let Some(dir) = &args.save_dir {
-        sinks.push(Box::new(ImageDirSink::create(dir)?));
+        sinks.push(Box::new(ImageDirSink::create(dir)?.with_ttc_warning(ttc_warning_s)));
     }
     if let Some(path) = &args.out_video {
-        sinks.push(video_sink(path, info)?);
+        sinks.push(video_sink(path, info, ttc_warning_s)?);
     }
     Ok(sinks)
 }
 
 #[cfg(feature = "video")]
-fn video_sink(path: &std::path::Path, info: &SourceInfo) -> Result<Box<dyn FrameSink>> {
+fn video_sink(path: &std::path::Path, info: &SourceInfo, ttc_warning_s: f32) -> Result<Box<dyn FrameSink>> {
     // Still images have no rate: one second each.
-    Ok(Box::new(darf_core::sink::VideoSink::create(path, info.fps.unwrap_or(1.0))?))
+    Ok(Box::new(darf_core::sink::VideoSink::create(path, info.fps.unwrap_or(1.0))?.with_ttc_warning(ttc_warning_s)))
 }
 
 #[cfg(not(feature = "video"))]
-fn video_sink(path: &std::path::Path, _info: &SourceInfo) -> Result<Box<dyn FrameSink>> {
+fn video_sink(path: &std::path::Path, _info: &SourceInfo, _ttc_warning_s: f32) -> Result<Box<dyn FrameSink>> {
     bail!("{}: --out-video needs darf-cli built with the `video` feature", path.display())
 }
 

@@ -27,17 +27,36 @@ pub fn colourise_depth(depth: &DepthMap) -> RgbImage {
     out
 }
 
+/// Colour of the box of an object about to be hit.
+pub const WARNING_RGB: [u8; 3] = [255, 0, 0];
+
 /// A copy of `frame` with the ROI outlined and every detection boxed and labelled with
-/// class, confidence and distance.
-pub fn annotate(frame: &RgbImage, result: &FrameResult) -> RgbImage {
+/// track id, class, confidence, distance and time to collision; objects whose time to collision
+/// is under `ttc_warning_s` get a thick warning box.
+pub fn annotate(frame: &RgbImage, result: &FrameResult, ttc_warning_s: f32) -> RgbImage {
     let mut out = frame.clone();
     draw_roi(&mut out, &result.roi.boxes);
     for det in &result.detections {
-        let colour = Rgb(class_rgb(det.class_id));
-        draw_box(&mut out, &det.bbox, colour, 2);
+        let (rgb, thickness) = style(det, ttc_warning_s);
+        let colour = Rgb(rgb);
+        draw_box(&mut out, &det.bbox, colour, thickness as i32);
         draw_label(&mut out, det.bbox.x1 as i32, det.bbox.y1 as i32, &label(det), colour);
     }
     out
+}
+
+/// Whether an object is closing in fast enough to warn about.
+pub fn is_warning(det: &RangedDetection, ttc_warning_s: f32) -> bool {
+    det.ttc_s.is_some_and(|t| t < ttc_warning_s)
+}
+
+/// Box colour and line thickness of a detection: its class's, or the warning's.
+pub fn style(det: &RangedDetection, ttc_warning_s: f32) -> ([u8; 3], u32) {
+    if is_warning(det, ttc_warning_s) {
+        (WARNING_RGB, 4)
+    } else {
+        (class_rgb(det.class_id), 2)
+    }
 }
 
 /// Outlines the ROI boxes.
@@ -84,10 +103,17 @@ fn draw_label(image: &mut RgbImage, x: i32, y: i32, text: &str, background: Rgb<
     }
 }
 
-/// The label of a detection: class, confidence, metres.
+/// The label of a detection: track id, class, confidence, metres, and TTC when closing.
 pub fn label(det: &RangedDetection) -> String {
     let distance = det.distance_m.map_or_else(|| "?".to_owned(), |d| format!("{d:.1}m"));
-    format!("{} {:.2} {}", det.class, det.confidence, distance)
+    let mut text = format!("{} {:.2} {}", det.class, det.confidence, distance);
+    if let Some(id) = det.track_id {
+        text = format!("#{id} {text}");
+    }
+    if let Some(ttc) = det.ttc_s {
+        text.push_str(&format!(" TTC {ttc:.1}s"));
+    }
+    text
 }
 
 /// Darkens the frame outside the ROI, so what the detector did not look at stands out.

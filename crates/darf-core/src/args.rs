@@ -58,6 +58,10 @@ pub struct ModelArgs {
     #[arg(long, value_name = "M")]
     pub camera_height: Option<f64>,
 
+    /// Do not track objects across frames (no ids, smoothed distances, speeds or TTC).
+    #[arg(long)]
+    pub no_track: bool,
+
     /// ONNX Runtime intra-op threads (0: one per core).
     #[arg(long, value_name = "N")]
     pub threads: Option<usize>,
@@ -85,6 +89,9 @@ impl ModelArgs {
         }
         if self.no_darf {
             config.darf.enabled = false;
+        }
+        if self.no_track {
+            config.tracker.enabled = false;
         }
         if let Some(conf) = self.conf {
             config.detector.confidence = conf;

@@ -25,6 +25,7 @@ use crate::detect::{DetectorFormat, Thresholds};
 use crate::error::{Error, Result};
 use crate::ranging::RangingConfig;
 use crate::runtime::RuntimeConfig;
+use crate::track::TrackerConfig;
 
 /// Everything the pipeline needs to know.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -40,6 +41,8 @@ pub struct Config {
     /// The camera's intrinsics and mounting, for the `ground-plane` and `fused` ranging methods.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub camera: Option<CameraConfig>,
+    /// Tracking across the frames of a video or stream.
+    pub tracker: TrackerConfig,
 }
 
 impl Default for Config {
@@ -52,6 +55,7 @@ impl Default for Config {
             darf: DarfConfig::default(),
             ranging: RangingConfig::default(),
             camera: None,
+            tracker: TrackerConfig::default(),
         }
     }
 }
@@ -163,6 +167,7 @@ impl Config {
 
     /// Checks values serde cannot: ranges and sizes.
     pub fn validate(&self) -> Result<()> {
+        self.tracker.validate()?;
         let d = &self.detector;
         let err = |m: String| Err(Error::Config(m));
         if !(0.0..=1.0).contains(&d.confidence) {

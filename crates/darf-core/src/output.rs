@@ -4,6 +4,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::geometry::BBox;
 use crate::ranging::RangingInfo;
+use crate::track::TtcSource;
 
 /// One frame's result.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -42,8 +43,24 @@ pub struct RangedDetection {
     /// SPEC §2.4 on the normalised depth map (1 = the frame's nearest); null if the box is empty.
     #[serde(with = "nan_as_null")]
     pub relative_depth: f32,
-    /// Metres from the camera; null when it could not be computed.
+    /// Metres from the camera, smoothed along the track when tracked; null when it could not
+    /// be computed.
     pub distance_m: Option<f32>,
+    /// This frame's own distance, before smoothing along the track.
+    #[serde(default)]
+    pub distance_raw_m: Option<f32>,
+    /// Stable within a stream, never reused; null while not (yet) tracked.
+    #[serde(default)]
+    pub track_id: Option<u64>,
+    /// Speed towards the camera, m/s (positive when approaching); null when not tracked.
+    #[serde(default)]
+    pub closing_speed_mps: Option<f32>,
+    /// Time to collision, s, only while closing.
+    #[serde(default)]
+    pub ttc_s: Option<f32>,
+    /// What `ttc_s` came from: `range`, `scale` or `fused`.
+    #[serde(default)]
+    pub ttc_source: Option<TtcSource>,
 }
 
 /// Milliseconds per stage.

@@ -140,6 +140,11 @@ impl DetectStage {
                     bbox: d.bbox,
                     relative_depth: range.relative_depth,
                     distance_m: range.distance_m,
+                    distance_raw_m: range.distance_m,
+                    track_id: None,
+                    closing_speed_mps: None,
+                    ttc_s: None,
+                    ttc_source: None,
                 }
             })
             .collect();

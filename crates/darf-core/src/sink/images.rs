@@ -14,12 +14,19 @@ use crate::pipeline::FrameOutput;
 /// number for video.
 pub struct ImageDirSink {
     dir: PathBuf,
+    ttc_warning_s: f32,
 }
 
 impl ImageDirSink {
     pub fn create(dir: &Path) -> Result<Self> {
         std::fs::create_dir_all(dir).map_err(|source| Error::Io { path: dir.to_owned(), error: source })?;
-        Ok(ImageDirSink { dir: dir.to_owned() })
+        Ok(ImageDirSink { dir: dir.to_owned(), ttc_warning_s: super::DEFAULT_TTC_WARNING_S })
+    }
+
+    /// Draws objects with a time to collision under `seconds` as warnings.
+    pub fn with_ttc_warning(mut self, seconds: f32) -> Self {
+        self.ttc_warning_s = seconds;
+        self
     }
 
     fn save(&self, image: &RgbImage, name: String) -> Result<()> {
@@ -37,7 +44,7 @@ impl FrameSink for ImageDirSink {
                 .file_stem()
                 .map_or_else(|| format!("frame_{:06}", result.frame), |s| s.to_string_lossy().into_owned()),
         };
-        self.save(&annotate::annotate(image, result), format!("{stem}.darf.png"))?;
+        self.save(&annotate::annotate(image, result, self.ttc_warning_s), format!("{stem}.darf.png"))?;
         let mut depth = annotate::colourise_depth(&output.depth);
         annotate::draw_roi(&mut depth, &output.roi.boxes);
         self.save(&depth, format!("{stem}.depth.png"))

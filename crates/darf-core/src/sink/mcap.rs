@@ -39,6 +39,7 @@ pub struct McapSink {
     channels: [u16; 4],
     sequence: u32,
     path: String,
+    ttc_warning_s: f32,
 }
 
 impl McapSink {
@@ -60,7 +61,13 @@ impl McapSink {
         for (slot, (topic, schema)) in channels.iter_mut().zip(CHANNELS) {
             *slot = writer.add_channel(schema_of(schema), topic, "json", &BTreeMap::new()).map_err(err)?;
         }
-        Ok(McapSink { writer: Some(writer), channels, sequence: 0, path: name })
+        Ok(McapSink { writer: Some(writer), channels, sequence: 0, path: name, ttc_warning_s: super::DEFAULT_TTC_WARNING_S })
+    }
+
+    /// Draws objects with a time to collision under `seconds` as warnings.
+    pub fn with_ttc_warning(mut self, seconds: f32) -> Self {
+        self.ttc_warning_s = seconds;
+        self
     }
 
     fn error(&self, detail: impl std::fmt::Display) -> Error {
@@ -127,8 +134,8 @@ impl FrameSink for McapSink {
         let mut points: Vec<Value> = result.roi.boxes.iter().map(|b| loop_of(b, &ts, annotate::ROI_RGB, 1.0)).collect();
         let mut texts = Vec::new();
         for det in &result.detections {
-            let rgb = annotate::class_rgb(det.class_id);
-            points.push(loop_of(&det.bbox, &ts, rgb, 2.0));
+            let (rgb, thickness) = annotate::style(det, self.ttc_warning_s);
+            points.push(loop_of(&det.bbox, &ts, rgb, thickness as f32));
             texts.push(json!({
                 "timestamp": ts,
                 "position": {"x": det.bbox.x1, "y": (det.bbox.y1 - 4.0).max(12.0)},

@@ -21,6 +21,9 @@ pub use self::video::VideoSink;
 use crate::error::Result;
 use crate::pipeline::FrameOutput;
 
+/// Time to collision under which sinks draw an object as a warning, unless told otherwise.
+pub const DEFAULT_TTC_WARNING_S: f32 = 3.0;
+
 /// A frame that could not be processed, as outputs record it.
 #[derive(Debug, Clone, PartialEq)]
 pub struct FailedFrame {

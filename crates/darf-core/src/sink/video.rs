@@ -15,12 +15,19 @@ use crate::video::VideoWriter;
 pub struct VideoSink {
     path: std::path::PathBuf,
     fps: f64,
+    ttc_warning_s: f32,
     writer: Option<VideoWriter>,
 }
 
 impl VideoSink {
     pub fn create(path: &Path, fps: f64) -> Result<Self> {
-        Ok(VideoSink { path: path.to_owned(), fps, writer: None })
+        Ok(VideoSink { path: path.to_owned(), fps, ttc_warning_s: super::DEFAULT_TTC_WARNING_S, writer: None })
+    }
+
+    /// Draws objects with a time to collision under `seconds` as warnings.
+    pub fn with_ttc_warning(mut self, seconds: f32) -> Self {
+        self.ttc_warning_s = seconds;
+        self
     }
 }
 
@@ -29,7 +36,7 @@ impl FrameSink for VideoSink {
         if self.writer.is_none() {
             self.writer = Some(VideoWriter::create(&self.path, image.width(), image.height(), self.fps)?);
         }
-        let mut frame = annotate::annotate(image, &output.result);
+        let mut frame = annotate::annotate(image, &output.result, self.ttc_warning_s);
         annotate::shade_outside(&mut frame, &output.roi);
         match self.writer.as_mut() {
             Some(writer) => writer.write(&frame),

@@ -49,6 +49,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
 use crate::geometry::BBox;
+use crate::output::FrameResult;
 use kalman::BoxFilter;
 use range::RangeFilter;
 
@@ -60,6 +61,8 @@ const MIN_DT: f64 = 1e-3;
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct TrackerConfig {
+    /// Track objects across the frames of a video or stream (`--no-track` turns it off).
+    pub enabled: bool,
     /// Detections scoring at least this are matched first, against every confirmed track.
     pub high_confidence: f32,
     /// Detections scoring in `[low_confidence, high_confidence)` are matched second, only to
@@ -97,6 +100,7 @@ pub struct TrackerConfig {
 impl Default for TrackerConfig {
     fn default() -> Self {
         TrackerConfig {
+            enabled: true,
             high_confidence: 0.5,
             low_confidence: 0.1,
             new_track_confidence: 0.6,
@@ -109,7 +113,7 @@ impl Default for TrackerConfig {
             range_accel_sigma: 2.0,
             min_closing_speed_mps: 0.1,
             min_expansion_rate: 0.01,
-            ttc_warning_s: 3.0,
+            ttc_warning_s: crate::sink::DEFAULT_TTC_WARNING_S,
         }
     }
 }
@@ -450,6 +454,26 @@ impl Tracker {
 
     /// Drops every track and the clock. Ids go on from where they were, so an id is never
     /// reused by this tracker; a new stream that wants ids from 1 takes a new tracker.
+    /// Tracks one frame's result in place, at its `timestamp_ms` (or `fallback_s` without one):
+    /// each detection keeps its per-frame distance as `distance_raw_m`, and a tracked one gets
+    /// its id, the smoothed `distance_m`, closing speed and time to collision.
+    pub fn track_result(&mut self, result: &mut FrameResult, fallback_s: f64) {
+        let t = result.timestamp_ms.map_or(fallback_s, |ms| ms / 1e3);
+        let inputs: Vec<TrackInput> = result
+            .detections
+            .iter()
+            .map(|d| TrackInput { bbox: d.bbox, confidence: d.confidence, class_id: d.class_id, distance_m: d.distance_raw_m })
+            .collect();
+        for (det, info) in result.detections.iter_mut().zip(self.update(t, &inputs)) {
+            let Some(info) = info else { continue };
+            det.track_id = Some(info.track_id);
+            det.distance_m = info.distance_m.or(det.distance_raw_m);
+            det.closing_speed_mps = info.closing_speed_mps;
+            det.ttc_s = info.ttc_s;
+            det.ttc_source = info.ttc_source;
+        }
+    }
+
     pub fn reset(&mut self) {
         self.tracks.clear();
         self.last_timestamp = None;
