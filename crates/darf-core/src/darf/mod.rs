@@ -173,24 +173,13 @@ impl DarfFilter {
     /// The ROI and the intermediate maps.
     pub fn apply_debug(&self, depth: &DepthMap) -> (Roi, DarfDebug) {
         let cfg = &self.config;
-        let (fw, fh) = (depth.width as usize, depth.height as usize);
-        let scale = cfg.work_scale.clamp(0.05, 1.0);
-        let ww = ((fw as f32 * scale).round() as usize).max(1);
-        let wh = ((fh as f32 * scale).round() as usize).max(1);
-        let (sx, sy) = (fw as f32 / ww as f32, fh as f32 / wh as f32);
+        let work = self.nearness(depth);
+        let (ww, wh, sx, sy) = (work.width, work.height, work.scale_x, work.scale_y);
 
-        // Downsample first, then normalise: the filter never touches full-resolution pixels.
-        let work = if (ww, wh) == (fw, fh) {
-            depth.data.clone()
-        } else {
-            resample_plane(&depth.data, fw, (0.0, 0.0, fw as f32, fh as f32), ww, wh)
-        };
-        let (work, near_min) = nearness_and_threshold(work, depth.kind, cfg);
-
-        let smoothed = smooth::bilateral(&work, ww, cfg.smooth_radius, cfg.smooth_sigma_space, cfg.smooth_sigma_range);
+        let smoothed = smooth::bilateral(&work.data, ww, cfg.smooth_radius, cfg.smooth_sigma_space, cfg.smooth_sigma_range);
         // Gradient per working pixel; the threshold is per frame pixel.
         let edges = edges::sobel_edges(&smoothed, ww, cfg.edge_threshold * (sx + sy) * 0.5, cfg.edge_floor);
-        let mut near: Vec<bool> = smoothed.iter().map(|&n| n >= near_min).collect();
+        let mut near: Vec<bool> = smoothed.iter().map(|&n| n >= work.near_min).collect();
         if cfg.exclude_ground {
             let ground = edges::ground(&smoothed, ww, cfg.ground_min_slope * sy, cfg.edge_floor);
             for (n, g) in near.iter_mut().zip(&ground) {
@@ -201,20 +190,77 @@ impl DarfFilter {
         let min_px = ((cfg.min_component_px as f32) / (sx * sy)).ceil().max(1.0) as usize;
         let components = regions::components(&near, &edges, ww, wh, min_px);
 
-        let mut boxes = Vec::with_capacity(components.len());
-        for c in &components {
-            let mut b = BBox::new(c.x0 as f32 * sx, c.y0 as f32 * sy, (c.x1 + 1) as f32 * sx, (c.y1 + 1) as f32 * sy);
-            if c.cut_px >= cfg.cut_min_px as usize {
-                let px = (b.width() * cfg.pad_ratio).max(cfg.pad_min_px);
-                let py = (b.height() * cfg.pad_ratio).max(cfg.pad_min_px);
-                b = BBox::new(b.x1 - px, b.y1 - py, b.x2 + px, b.y2 + py);
-            }
-            boxes.push(b.clamp(fw as f32, fh as f32));
-        }
-        let boxes = regions::merge_overlapping(boxes);
+        let boxes = regions::merge_overlapping(self.component_boxes(&work, &components));
         let roi = Roi::from_boxes(boxes, depth.width, depth.height);
         (roi, DarfDebug { work_width: ww, work_height: wh, smoothed, edges, near, components })
     }
+
+    /// What the four steps start from: `depth` downsampled to the working resolution
+    /// (`work_scale`), then normalised to nearness, with the near threshold for it.
+    ///
+    /// Downsampling comes first, so the filter never touches full-resolution pixels.
+    pub fn nearness(&self, depth: &DepthMap) -> WorkingNearness {
+        let cfg = &self.config;
+        let (fw, fh) = (depth.width as usize, depth.height as usize);
+        let scale = cfg.work_scale.clamp(0.05, 1.0);
+        let ww = ((fw as f32 * scale).round() as usize).max(1);
+        let wh = ((fh as f32 * scale).round() as usize).max(1);
+        let work = if (ww, wh) == (fw, fh) {
+            depth.data.clone()
+        } else {
+            resample_plane(&depth.data, fw, (0.0, 0.0, fw as f32, fh as f32), ww, wh)
+        };
+        let (data, near_min) = nearness_and_threshold(work, depth.kind, cfg);
+        WorkingNearness {
+            data,
+            width: ww,
+            height: wh,
+            scale_x: fw as f32 / ww as f32,
+            scale_y: fh as f32 / wh as f32,
+            near_min,
+            frame_width: depth.width,
+            frame_height: depth.height,
+        }
+    }
+
+    /// Step 4 before merging: each kept component's box in frame pixels, padded where the
+    /// near threshold cuts the object off, clamped to the frame.
+    pub fn component_boxes(&self, work: &WorkingNearness, components: &[regions::Component]) -> Vec<BBox> {
+        let cfg = &self.config;
+        let (sx, sy) = (work.scale_x, work.scale_y);
+        let (fw, fh) = (work.frame_width as f32, work.frame_height as f32);
+        components
+            .iter()
+            .map(|c| {
+                let mut b = BBox::new(c.x0 as f32 * sx, c.y0 as f32 * sy, (c.x1 + 1) as f32 * sx, (c.y1 + 1) as f32 * sy);
+                if c.cut_px >= cfg.cut_min_px as usize {
+                    let px = (b.width() * cfg.pad_ratio).max(cfg.pad_min_px);
+                    let py = (b.height() * cfg.pad_ratio).max(cfg.pad_min_px);
+                    b = BBox::new(b.x1 - px, b.y1 - py, b.x2 + px, b.y2 + py);
+                }
+                b.clamp(fw, fh)
+            })
+            .collect()
+    }
+}
+
+/// A depth map as the filter's steps see it ([`DarfFilter::nearness`]).
+#[derive(Debug, Clone)]
+pub struct WorkingNearness {
+    /// Nearness at the working resolution, row-major, in `[0, 1]` with 1 = the frame's nearest.
+    pub data: Vec<f32>,
+    /// The working resolution.
+    pub width: usize,
+    pub height: usize,
+    /// Frame pixels per working pixel.
+    pub scale_x: f32,
+    pub scale_y: f32,
+    /// Nearness at or above which a pixel is near: `near_threshold`, or for metric depth the
+    /// nearness of `near_range_m` in this frame.
+    pub near_min: f32,
+    /// The frame's size.
+    pub frame_width: u32,
+    pub frame_height: u32,
 }
 
 /// The nearness map (SPEC §2.2 normalisation of `values`) and the nearness at or above which
