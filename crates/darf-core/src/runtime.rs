@@ -21,17 +21,11 @@ pub const ORT_VERSION: &str = "1.31.1";
 const LOCAL_LIB_DIR: &str = ".darf/onnxruntime";
 
 /// Per-session ONNX Runtime options.
-#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[derive(Debug, Clone, Default, Serialize, Deserialize, PartialEq)]
 #[serde(default, deny_unknown_fields)]
 pub struct RuntimeConfig {
     /// Threads ONNX Runtime uses inside one operator; 0 lets it pick (one per core).
     pub intra_threads: usize,
-}
-
-impl Default for RuntimeConfig {
-    fn default() -> Self {
-        RuntimeConfig { intra_threads: 0 }
-    }
 }
 
 static ENVIRONMENT: OnceLock<std::result::Result<Environment, String>> = OnceLock::new();

@@ -220,7 +220,7 @@ impl YoloModel {
     pub fn check_input(&self, input: (u32, u32)) -> Result<()> {
         let ok = match self.shape {
             InputShape::Fixed { width, height } => input == (width, height),
-            InputShape::Dynamic { stride } => input.0 % stride == 0 && input.1 % stride == 0 && input.0 > 0 && input.1 > 0,
+            InputShape::Dynamic { stride } => input.0.is_multiple_of(stride) && input.1.is_multiple_of(stride) && input.0 > 0 && input.1 > 0,
         };
         if ok {
             Ok(())
