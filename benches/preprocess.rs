@@ -16,8 +16,7 @@ use std::hint::black_box;
 
 use criterion::{criterion_group, criterion_main, Criterion};
 use darf_core::depth::DepthPreset;
-use darf_core::preprocess::{resample_plane, to_chw, Letterbox, Normalization, PadAlign};
-use image::imageops::{self, FilterType};
+use darf_core::preprocess::{resample_plane, resize_rgb, to_chw, Letterbox, Normalization, PadAlign};
 use image::RgbImage;
 
 /// RT-MonoDepth-S's fixed input size (the default depth preset).
@@ -53,8 +52,8 @@ fn preprocess(c: &mut Criterion) {
             eprintln!("{}: detector input {}×{} (image {}×{} inside)", frame.id, input.0, input.1, lb.inner_w, lb.inner_h);
             Case {
                 detector_input: input,
-                detector_resized: imageops::resize(&frame.image, lb.inner_w, lb.inner_h, FilterType::Triangle),
-                depth_resized: imageops::resize(&frame.image, dw, dh, FilterType::Triangle),
+                detector_resized: resized(&frame.image, lb.inner_w, lb.inner_h),
+                depth_resized: resized(&frame.image, dw, dh),
                 // Values do not change the cost of bilinear resampling: a ramp stands in for disparity.
                 depth_output: (0..(dw * dh) as usize).map(|i| (i % dw as usize) as f32 / dw as f32).collect(),
                 frame,
@@ -71,7 +70,7 @@ fn preprocess(c: &mut Criterion) {
     for case in &cases {
         let lb = letterbox(case);
         group.bench_function(case.frame.id, |b| {
-            b.iter(|| imageops::resize(black_box(&case.frame.image), lb.inner_w, lb.inner_h, FilterType::Triangle))
+            b.iter(|| resize_rgb(black_box(&case.frame.image), lb.inner_w, lb.inner_h))
         });
     }
     group.finish();
@@ -96,7 +95,7 @@ fn preprocess(c: &mut Criterion) {
     let mut group = c.benchmark_group("preprocess/depth_resize");
     for case in &cases {
         group.bench_function(case.frame.id, |b| {
-            b.iter(|| imageops::resize(black_box(&case.frame.image), dw, dh, FilterType::Triangle))
+            b.iter(|| resize_rgb(black_box(&case.frame.image), dw, dh))
         });
     }
     group.finish();
@@ -138,3 +137,8 @@ criterion_group! {
     targets = preprocess
 }
 criterion_main!(benches);
+
+/// The frame at `width × height`, resized as the pipeline resizes it.
+fn resized(image: &RgbImage, width: u32, height: u32) -> RgbImage {
+    RgbImage::from_raw(width, height, resize_rgb(image, width, height)).expect("resize_rgb returns width × height RGB pixels")
+}

@@ -108,15 +108,14 @@ pub fn to_chw(image: &RgbImage, lb: &Letterbox, norm: &Normalization, pad: u8, o
         out[channel_of(c) * plane..(channel_of(c) + 1) * plane].fill(v);
     }
     let resized;
-    let inner = if image.width() == lb.inner_w && image.height() == lb.inner_h {
-        image
+    let raw: &[u8] = if image.width() == lb.inner_w && image.height() == lb.inner_h {
+        image.as_raw()
     } else {
-        resized = imageops::resize(image, lb.inner_w, lb.inner_h, imageops::FilterType::Triangle);
+        resized = resize_rgb(image, lb.inner_w, lb.inner_h);
         &resized
     };
     let (px, py) = (lb.pad_x as usize, lb.pad_y as usize);
-    let iw = inner.width() as usize;
-    let raw = inner.as_raw();
+    let iw = lb.inner_w as usize;
     let (c0, c1, c2) = (channel_of(0) * plane, channel_of(1) * plane, channel_of(2) * plane);
     for (y, row) in raw.chunks_exact(iw * 3).enumerate() {
         let base = (y + py) * w + px;
@@ -125,6 +124,25 @@ pub fn to_chw(image: &RgbImage, lb: &Letterbox, norm: &Normalization, pad: u8, o
             out[c1 + base + x] = norm.apply(1, p[1]);
             out[c2 + base + x] = norm.apply(2, p[2]);
         }
+    }
+}
+
+/// `image` resized to `width × height` (bilinear convolution, which also averages when shrinking),
+/// as packed RGB bytes.
+///
+/// SIMD resizing: on a 1242×375 frame to the detector's 640×193 it is several times faster than
+/// `image::imageops::resize` with the same filter.
+pub fn resize_rgb(image: &RgbImage, width: u32, height: u32) -> Vec<u8> {
+    use fast_image_resize::{images::{Image, ImageRef}, FilterType, PixelType, ResizeAlg, ResizeOptions, Resizer};
+    let fallback = || imageops::resize(image, width, height, imageops::FilterType::Triangle).into_raw();
+    // RGB bytes need no alignment, and the buffer is exactly the image's: these cannot fail, but
+    // if they ever did, the slower resize gives the same picture.
+    let Ok(src) = ImageRef::new(image.width(), image.height(), image.as_raw(), PixelType::U8x3) else { return fallback() };
+    let mut dst = Image::new(width, height, PixelType::U8x3);
+    let options = ResizeOptions::new().resize_alg(ResizeAlg::Convolution(FilterType::Bilinear));
+    match Resizer::new().resize(&src, &mut dst, &options) {
+        Ok(()) => dst.into_vec(),
+        Err(_) => fallback(),
     }
 }
 

@@ -21,11 +21,48 @@ pub const ORT_VERSION: &str = "1.31.1";
 const LOCAL_LIB_DIR: &str = ".darf/onnxruntime";
 
 /// Per-session ONNX Runtime options.
-#[derive(Debug, Clone, Default, Serialize, Deserialize, PartialEq)]
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(default, deny_unknown_fields)]
 pub struct RuntimeConfig {
     /// Threads ONNX Runtime uses inside one operator; 0 lets it pick (one per core).
     pub intra_threads: usize,
+    /// Graph optimisation before the first run.
+    pub optimization: Optimization,
+    /// Plan each input shape's memory once and reuse the plan on later runs.
+    pub memory_pattern: bool,
+    /// Idle intra-op threads spin before they sleep: quicker to pick up the next operator, but
+    /// the spinning takes cores away from a stage running beside it.
+    pub spinning: bool,
+}
+
+impl Default for RuntimeConfig {
+    fn default() -> Self {
+        RuntimeConfig { intra_threads: 0, optimization: Optimization::All, memory_pattern: true, spinning: true }
+    }
+}
+
+/// ONNX Runtime's graph optimisation levels.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Optimization {
+    Disable,
+    /// Constant folding and redundant node removal.
+    Basic,
+    /// Also operator fusions.
+    Extended,
+    /// Also memory layout changes.
+    All,
+}
+
+impl From<Optimization> for GraphOptimizationLevel {
+    fn from(level: Optimization) -> Self {
+        match level {
+            Optimization::Disable => GraphOptimizationLevel::Disable,
+            Optimization::Basic => GraphOptimizationLevel::Level1,
+            Optimization::Extended => GraphOptimizationLevel::Level2,
+            Optimization::All => GraphOptimizationLevel::All,
+        }
+    }
 }
 
 static ENVIRONMENT: OnceLock<std::result::Result<Environment, String>> = OnceLock::new();
@@ -74,7 +111,11 @@ pub fn load_session(path: &Path, config: &RuntimeConfig) -> Result<Session> {
     let model_err = |e: &dyn std::fmt::Display| Error::Model { path: path.to_owned(), detail: e.to_string() };
     let mut builder = Session::builder(env)
         .map_err(|e| model_err(&e))?
-        .with_optimization_level(GraphOptimizationLevel::All)
+        .with_optimization_level(config.optimization.into())
+        .map_err(|e| model_err(&e))?
+        .with_memory_pattern(config.memory_pattern)
+        .map_err(|e| model_err(&e))?
+        .with_intra_op_spinning(config.spinning)
         .map_err(|e| model_err(&e))?;
     if config.intra_threads > 0 {
         builder = builder.with_intra_threads(config.intra_threads).map_err(|e| model_err(&e))?;

@@ -452,8 +452,6 @@ impl Tracker {
         out
     }
 
-    /// Drops every track and the clock. Ids go on from where they were, so an id is never
-    /// reused by this tracker; a new stream that wants ids from 1 takes a new tracker.
     /// Tracks one frame's result in place, at its `timestamp_ms` (or `fallback_s` without one):
     /// each detection keeps its per-frame distance as `distance_raw_m`, and a tracked one gets
     /// its id, the smoothed `distance_m`, closing speed and time to collision.
@@ -474,6 +472,8 @@ impl Tracker {
         }
     }
 
+    /// Drops every track and the clock. Ids go on from where they were, so an id is never
+    /// reused by this tracker; a new stream that wants ids from 1 takes a new tracker.
     pub fn reset(&mut self) {
         self.tracks.clear();
         self.last_timestamp = None;
