@@ -51,6 +51,7 @@ components:
       properties:
         frame: { type: integer, minimum: 0, description: "HTTP: the server's request counter; stream: the frame's 0-based position in the stream." }
         source: { type: string, description: "`http`, or `stream-<n>` for stream n." }
+        timestamp_ms: { type: number, description: "Stream only: the frame's `timestamp_ms` as the client sent it, the time the tracker used. Absent when the client sent none, and for HTTP frames." }
         width: { type: integer }
         height: { type: integer }
         roi:
@@ -62,14 +63,19 @@ components:
           type: array
           items:
             type: object
-            required: [class_id, class, confidence, bbox, relative_depth, distance_m]
+            required: [class_id, class, confidence, bbox, relative_depth, distance_m, distance_raw_m, track_id, closing_speed_mps, ttc_s, ttc_source]
             properties:
               class_id: { type: integer }
               class: { type: string }
               confidence: { type: number }
               bbox: { type: array, items: { type: number }, minItems: 4, maxItems: 4, description: "[x1, y1, x2, y2] in frame pixels" }
               relative_depth: { type: [number, "null"] }
-              distance_m: { type: [number, "null"], description: Metres from the camera. }
+              distance_m: { type: [number, "null"], description: "Metres from the camera, smoothed along the track when tracked (else the frame's own, `distance_raw_m`)." }
+              distance_raw_m: { type: [number, "null"], description: "This frame's own distance, before smoothing." }
+              track_id: { type: [integer, "null"], minimum: 1, description: "Stream only: from 1 in each stream, stable for the object's life and never reused within the stream; null until the track is confirmed, with --no-track, and always for /v1/detect." }
+              closing_speed_mps: { type: [number, "null"], description: "Speed towards the camera, m/s, positive when approaching; null when not tracked." }
+              ttc_s: { type: [number, "null"], description: "Time to collision, s, only while closing; null otherwise." }
+              ttc_source: { enum: [range, scale, fused, null], description: "What ttc_s came from: the range filter, the box's growth, or both." }
         ranging:
           type: object
           properties:
@@ -89,7 +95,7 @@ components:
       additionalProperties: false
       properties:
         id: { type: [string, number], description: Echoed in the frame's reply; default the frame's 0-based position in the stream. }
-        timestamp_ms: { type: number, description: Echoed unchanged in the frame's reply. }
+        timestamp_ms: { type: number, description: "The frame's time, ms (any origin, increasing along the stream). Echoed unchanged in the frame's reply, copied into `result.timestamp_ms`, and the tracker's clock; without it the tracker uses the time the server received the frame." }
     StreamMessage:
       description: A message the server sends on `/v1/stream`.
       oneOf:
@@ -121,6 +127,7 @@ paths:
   /v1/detect:
     post:
       summary: Detect and range the objects in one frame.
+      description: "A single frame is not tracked: `track_id`, `closing_speed_mps`, `ttc_s` and `ttc_source` are null and `distance_m` equals `distance_raw_m`."
       security: [{ bearer: [] }, {}]
       parameters:
         - $ref: "#/components/parameters/no_darf"
@@ -158,6 +165,15 @@ paths:
         server stops reading, answers the frames it accepted, and closes with 1001. A message over
         --max-body-bytes, or a client that does not read a reply within --io-timeout, ends the
         stream.
+
+        Each stream has its own tracker (unless the server runs with `--no-track`), applied to
+        the results in order: detections get a `track_id` (from 1 in each stream, never reused
+        within it), the smoothed `distance_m`, `closing_speed_mps` and `ttc_s`. Its clock is the
+        client's `timestamp_ms` for each frame, or else the time the server received the frame
+        since the stream opened; send timestamps for every frame or for none. Frames dropped in
+        real-time mode never reach the tracker (the next step is longer), and a frame answered
+        with an error leaves it unchanged. A track unmatched for longer than `tracker.max_age_s`
+        of stream time (1 s by default) ends.
       security: [{ bearer: [] }, {}]
       parameters:
         - $ref: "#/components/parameters/no_darf"

@@ -5,6 +5,10 @@
 //! A stream has one frame at a worker and up to `stream_queue` waiting. When the queue is full,
 //! real-time mode drops the oldest waiting frame (reported in a `dropped` message) and lossless
 //! mode stops reading, so TCP pushes back on the client.
+//!
+//! Each stream has its own [`Tracker`] (unless tracking is off), fed the results in the order
+//! they go back, at the client's `timestamp_ms` or else the time the frame arrived: a dropped
+//! frame just makes the next prediction step longer, and a failed one leaves the tracker alone.
 
 use std::collections::VecDeque;
 use std::sync::Arc;
@@ -17,6 +21,7 @@ use axum::extract::ws::{CloseFrame, Message, Utf8Bytes, WebSocket, WebSocketUpgr
 use axum::extract::{Query, State};
 use axum::http::StatusCode;
 use axum::response::{IntoResponse, Response};
+use darf_core::track::Tracker;
 use darf_core::{FrameOptions, FrameResult};
 use futures_util::{SinkExt, StreamExt};
 use serde::{Deserialize, Serialize};
@@ -101,6 +106,9 @@ struct Pending {
     id: Value,
     timestamp_ms: Option<Number>,
     seq: u64,
+    /// Seconds from the stream's start to the frame's arrival: the tracker's clock when the
+    /// client sends no timestamp.
+    received_s: f64,
     bytes: Bytes,
     queued: Queued,
 }
@@ -108,6 +116,7 @@ struct Pending {
 struct InFlight {
     id: Value,
     timestamp_ms: Option<Number>,
+    received_s: f64,
     result: oneshot::Receiver<Result<FrameResult, FrameError>>,
 }
 
@@ -133,6 +142,8 @@ async fn run(app: Arc<App>, socket: WebSocket, mode: Mode, options: FrameOptions
     let mut seq = 0u64;
     let mut reading = true;
     let mut going_away = false;
+    let started = Instant::now();
+    let mut tracker = app.config.tracker.enabled.then(|| Tracker::new(app.config.tracker.clone()));
 
     let end = loop {
         if in_flight.is_none() {
@@ -170,6 +181,16 @@ async fn run(app: Arc<App>, socket: WebSocket, mode: Mode, options: FrameOptions
                 }
             }, if in_flight.is_some() => {
                 let Some(done) = in_flight.take() else { continue };
+                let mut outcome = outcome;
+                if let Ok(Ok(result)) = &mut outcome {
+                    // The output carries the time the tracker used, when the client gave it.
+                    if let Some(ms) = done.timestamp_ms.as_ref().and_then(Number::as_f64) {
+                        result.timestamp_ms = Some(ms);
+                    }
+                    if let Some(tracker) = tracker.as_mut() {
+                        tracker.track_result(result, done.received_s);
+                    }
+                }
                 if !dropped.is_empty() {
                     let ids = std::mem::take(&mut dropped);
                     if send(&app, &mut sink, &Outgoing::Dropped { ids: &ids, reason: "queue_full" }).await.is_err() {
@@ -220,6 +241,7 @@ async fn run(app: Arc<App>, socket: WebSocket, mode: Mode, options: FrameOptions
                         id,
                         timestamp_ms: m.and_then(|m| m.timestamp_ms),
                         seq,
+                        received_s: started.elapsed().as_secs_f64(),
                         bytes,
                         queued: Queued::new(&app.metrics.queue_depth),
                     };
@@ -262,12 +284,12 @@ fn submit(
     frame: Pending,
     options: FrameOptions,
 ) -> Result<InFlight, (Value, Option<Number>)> {
-    let Pending { id, timestamp_ms, seq, bytes, queued } = frame;
+    let Pending { id, timestamp_ms, seq, received_s, bytes, queued } = frame;
     let (reply, result) = oneshot::channel();
     let job = Job { bytes, index: seq, source_name: name.to_owned(), options, reply, queued, enqueued_at: Instant::now() };
     // One frame per stream at a time keeps results in order and leaves room for per-stream state.
     match app.scheduler.submit(source.id, job, 1) {
-        Ok(()) => Ok(InFlight { id, timestamp_ms, result }),
+        Ok(()) => Ok(InFlight { id, timestamp_ms, received_s, result }),
         Err((SubmitError::Closed | SubmitError::Full, _)) => Err((id, timestamp_ms)),
     }
 }

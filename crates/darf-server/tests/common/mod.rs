@@ -234,15 +234,27 @@ impl StreamReport {
     }
 }
 
-/// Sends `frames` (each preceded by its id and timestamp) on one stream while reading replies,
-/// until every frame is accounted for; `pace` waits between sends.
+/// Sends `frames` (each preceded by its id and a timestamp 40 ms after the last) on one stream
+/// while reading replies, until every frame is accounted for; `pace` waits between sends.
 pub async fn run_stream(ws: Ws, frames: &[Vec<u8>], pace: Option<Duration>) -> StreamReport {
+    run_stream_with(ws, frames, pace, |i| Some(serde_json::json!({ "id": i, "timestamp_ms": 1000 + 40 * i as u64 }))).await
+}
+
+/// [`run_stream`] with `meta(i)` as the text message before frame `i` (`None`: none, so the
+/// frame's id is its position).
+pub async fn run_stream_with(
+    ws: Ws,
+    frames: &[Vec<u8>],
+    pace: Option<Duration>,
+    meta: impl Fn(usize) -> Option<Value> + Send + 'static,
+) -> StreamReport {
     let (mut tx, mut rx) = ws.split();
     let owned: Vec<Vec<u8>> = frames.to_vec();
     let sender = tokio::spawn(async move {
         for (i, frame) in owned.into_iter().enumerate() {
-            let meta = serde_json::json!({ "id": i, "timestamp_ms": 1000 + 40 * i as u64 });
-            tx.send(Message::Text(meta.to_string().into())).await.expect("send meta");
+            if let Some(meta) = meta(i) {
+                tx.send(Message::Text(meta.to_string().into())).await.expect("send meta");
+            }
             tx.send(Message::Binary(frame.into())).await.expect("send frame");
             if let Some(p) = pace {
                 tokio::time::sleep(p).await;
