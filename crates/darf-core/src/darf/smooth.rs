@@ -26,34 +26,50 @@ pub fn bilateral(src: &[f32], width: usize, radius: u32, sigma_space: f32, sigma
             let d = i as f32 / BINS as f32 * span;
             (-(d * d) / (2.0 * sigma_range * sigma_range)).exp()
         })
+        .chain([0.0])
         .collect();
     let to_bin = BINS as f32 / span;
+    // The source with its border replicated `r` pixels out, so the window never needs clamping.
     let side = (2 * r + 1) as usize;
-    let mut out = vec![0.0f32; src.len()];
-    out.par_chunks_mut(width).enumerate().for_each(|(y, row)| {
+    let r = r as usize;
+    let pw = width + 2 * r;
+    let mut padded = Vec::with_capacity(pw * (height + 2 * r));
+    for py in 0..height + 2 * r {
+        let line = &src[py.saturating_sub(r).min(height - 1) * width..][..width];
+        padded.extend(std::iter::repeat_n(line[0], r));
+        padded.extend_from_slice(line);
+        padded.extend(std::iter::repeat_n(line[width - 1], r));
+    }
+    let smooth_row = |y: usize, row: &mut [f32]| {
         for (x, value) in row.iter_mut().enumerate() {
-            let centre = src[y * width + x];
+            let centre = padded[(y + r) * pw + x + r];
             let (mut acc, mut norm) = (0.0f32, 0.0f32);
-            for dy in -r..=r {
-                let yy = (y as isize + dy).clamp(0, height as isize - 1) as usize;
-                let line = &src[yy * width..(yy + 1) * width];
-                let krow = &spatial[((dy + r) as usize) * side..((dy + r) as usize + 1) * side];
-                for (k, dx) in (-r..=r).enumerate() {
-                    let xx = (x as isize + dx).clamp(0, width as isize - 1) as usize;
-                    let v = line[xx];
-                    let bin = ((v - centre).abs() * to_bin) as usize;
-                    if bin <= BINS {
-                        let w = krow[k] * range_lut[bin];
-                        acc += w * v;
-                        norm += w;
-                    }
+            for (wy, krow) in spatial.chunks_exact(side).enumerate() {
+                let line = &padded[(y + wy) * pw + x..][..side];
+                for (&v, &k) in line.iter().zip(krow) {
+                    // Past the table's end the weight is the table's last entry, 0.
+                    let bin = (((v - centre).abs() * to_bin) as usize).min(BINS + 1);
+                    let w = k * range_lut[bin];
+                    acc += w * v;
+                    norm += w;
                 }
             }
             *value = if norm > 0.0 { acc / norm } else { centre };
         }
-    });
+    };
+    let mut out = vec![0.0f32; src.len()];
+    // Rows in parallel only where the map is large enough to pay for waking another thread:
+    // at the filter's quarter resolution a frame is a fraction of a millisecond of work.
+    if src.len() >= PARALLEL_MIN_PIXELS {
+        out.par_chunks_mut(width).enumerate().for_each(|(y, row)| smooth_row(y, row));
+    } else {
+        out.chunks_mut(width).enumerate().for_each(|(y, row)| smooth_row(y, row));
+    }
     out
 }
+
+/// Maps at least this large are smoothed on several threads.
+const PARALLEL_MIN_PIXELS: usize = 250_000;
 
 #[cfg(test)]
 mod tests {
