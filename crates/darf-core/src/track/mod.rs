@@ -82,12 +82,18 @@ pub struct TrackerConfig {
     pub max_misses: u32,
     /// ...and up to this many seconds, whichever ends it first.
     pub max_age_s: f64,
-    /// Sigma of a measured distance as a fraction of the distance (monocular ranging errs in
-    /// proportion to it).
+    /// Sigma of a measured distance's scatter from frame to frame, as a fraction of the distance
+    /// (monocular ranging errs in proportion to it). The error an object keeps from frame to
+    /// frame is no noise a filter can remove, and the odd far-off reading is the gate's
+    /// (`range_gate_sigma`), so this is smaller than ranging's typical error.
     pub range_sigma_rel: f32,
     /// White-acceleration noise density of the range filter, m/s² per √Hz: how fast the closing
     /// speed is allowed to change.
     pub range_accel_sigma: f32,
+    /// A measured distance further than this many sigmas from the track's prediction is taken
+    /// for an outlier and skipped (three in a row restart the distance filter); 0 turns the
+    /// gate off.
+    pub range_gate_sigma: f32,
     /// Least closing speed, m/s, for a time to collision where the distance is known.
     pub min_closing_speed_mps: f32,
     /// Least box growth `ḣ / h`, 1/s, for a time to collision from scale alone (0.01 reports
@@ -109,8 +115,9 @@ impl Default for TrackerConfig {
             min_hits: 3,
             max_misses: 30,
             max_age_s: 1.0,
-            range_sigma_rel: 0.08,
+            range_sigma_rel: 0.05,
             range_accel_sigma: 2.0,
+            range_gate_sigma: 3.0,
             min_closing_speed_mps: 0.1,
             min_expansion_rate: 0.01,
             ttc_warning_s: crate::sink::DEFAULT_TTC_WARNING_S,
@@ -158,8 +165,11 @@ impl TrackerConfig {
                 return Err(Error::Config(format!("tracker.{name} must be positive, got {v}")));
             }
         }
-        for (name, v) in [("min_closing_speed_mps", self.min_closing_speed_mps), ("min_expansion_rate", self.min_expansion_rate)]
-        {
+        for (name, v) in [
+            ("min_closing_speed_mps", self.min_closing_speed_mps),
+            ("min_expansion_rate", self.min_expansion_rate),
+            ("range_gate_sigma", self.range_gate_sigma),
+        ] {
             if !(v.is_finite() && v >= 0.0) {
                 return Err(Error::Config(format!("tracker.{name} must be finite and not negative, got {v}")));
             }
@@ -273,7 +283,7 @@ impl Track {
         self.kf.update(&det.bbox);
         if let Some(z) = det.distance_m {
             match &mut self.range {
-                Some(range) => range.update(z, config.range_sigma_rel),
+                Some(range) => range.update(z, config.range_sigma_rel, config.range_gate_sigma),
                 None => self.range = RangeFilter::new(z, config.range_sigma_rel),
             }
         }
@@ -800,6 +810,7 @@ mod tests {
             TrackerConfig { min_hits: 0, ..config.clone() },
             TrackerConfig { max_age_s: f64::NAN, ..config.clone() },
             TrackerConfig { range_sigma_rel: -0.1, ..config.clone() },
+            TrackerConfig { range_gate_sigma: -1.0, ..config.clone() },
             TrackerConfig { high_confidence: 1.5, ..config.clone() },
         ];
         for c in bad {

@@ -5,11 +5,23 @@
 //! the measured one (scaling by the measurement would trust short readings more and bias the
 //! estimate low). Process noise is continuous white acceleration of density `accel_sigma²`,
 //! which composes exactly over any time step: one 0.5 s step equals five 0.1 s steps.
+//!
+//! Monocular ranges have heavy tails: a box cut by the frame edge or an occluder, or one that
+//! slid onto a neighbour, is off by tens of percent for a frame or two. Once the filter has a
+//! rate, a reading further than `gate_sigma` innovation sigmas from the prediction is skipped,
+//! and [`RESTART_AFTER`] such readings in a row restart the filter on the newest (the distance
+//! really did change, or the first readings were the odd ones).
 
 use nalgebra::{Matrix2, RowVector2, Vector2};
 
 /// Sigma of the unknown initial rate of change, m/s: road traffic closes at up to tens of m/s.
 const INITIAL_SPEED_SIGMA: f64 = 10.0;
+
+/// Readings the gate skips in a row before the filter restarts on the latest.
+const RESTART_AFTER: u32 = 3;
+
+/// Measurements a filter takes before its gate applies: until then its rate is a guess.
+const GATE_AFTER: u32 = 3;
 
 #[derive(Debug, Clone)]
 pub(super) struct RangeFilter {
@@ -19,6 +31,8 @@ pub(super) struct RangeFilter {
     updates: u32,
     /// Seconds since the last measurement.
     since_update: f64,
+    /// Readings skipped by the gate in a row.
+    rejected: u32,
 }
 
 /// A distance [`RangeFilter`] can take: finite and positive.
@@ -36,6 +50,7 @@ impl RangeFilter {
             p: Matrix2::new(sz * sz, 0.0, 0.0, INITIAL_SPEED_SIGMA * INITIAL_SPEED_SIGMA),
             updates: 1,
             since_update: 0.0,
+            rejected: 0,
         })
     }
 
@@ -48,17 +63,30 @@ impl RangeFilter {
         self.since_update += dt;
     }
 
-    /// Corrects with a measured distance; an unusable one is skipped.
-    pub(super) fn update(&mut self, z: f32, sigma_rel: f32) {
-        let Some(z) = usable(z) else { return };
-        let scale = if self.x[0] > 0.0 { self.x[0] } else { z };
+    /// Corrects with a measured distance; an unusable one is skipped, and so is one beyond
+    /// `gate_sigma` innovation sigmas (0: no gate) once the filter has a rate, unless it is the
+    /// [`RESTART_AFTER`]th in a row, which restarts the filter on it.
+    pub(super) fn update(&mut self, z: f32, sigma_rel: f32, gate_sigma: f32) {
+        let Some(zm) = usable(z) else { return };
+        let scale = if self.x[0] > 0.0 { self.x[0] } else { zm };
         let sz = f64::from(sigma_rel) * scale;
         let s = self.p[(0, 0)] + sz * sz;
         if !s.is_finite() || s <= 0.0 {
             return;
         }
+        let innovation = zm - self.x[0];
+        if gate_sigma > 0.0 && self.updates >= GATE_AFTER && innovation.abs() > f64::from(gate_sigma) * s.sqrt() {
+            self.rejected += 1;
+            if self.rejected >= RESTART_AFTER {
+                if let Some(fresh) = RangeFilter::new(z, sigma_rel) {
+                    *self = fresh;
+                }
+            }
+            return;
+        }
+        self.rejected = 0;
         let gain = self.p.column(0) / s;
-        let x = self.x + gain * (z - self.x[0]);
+        let x = self.x + gain * innovation;
         let p = self.p - gain * self.p.row(0);
         if x.iter().chain(p.iter()).all(|v| v.is_finite()) {
             self.x = x;
@@ -106,7 +134,7 @@ mod tests {
         let mut f = RangeFilter::new(40.0, 0.08).unwrap();
         for k in 1..=40 {
             f.predict(0.1, 1.0);
-            f.update(40.0 - 5.0 * 0.1 * k as f32, 0.08);
+            f.update(40.0 - 5.0 * 0.1 * k as f32, 0.08, 3.0);
         }
         assert!((f.closing_speed().unwrap() - 5.0).abs() < 0.05);
         assert!((f.distance() - 20.0).abs() < 0.05);
@@ -120,10 +148,42 @@ mod tests {
         let mut f = RangeFilter::new(10.0, 0.08).unwrap();
         for z in [f32::NAN, f32::INFINITY, -3.0, 0.0] {
             f.predict(0.1, 1.0);
-            f.update(z, 0.08);
+            f.update(z, 0.08, 3.0);
         }
         assert_eq!(f.distance(), 10.0);
         assert_eq!(f.closing_speed(), None);
         assert!((f.since_update() - 0.4).abs() < 1e-9);
+    }
+
+    #[test]
+    fn gate_skips_outliers_and_restarts_on_a_lasting_change() {
+        let step = |f: &mut RangeFilter, z: f32| {
+            f.predict(0.1, 2.0);
+            f.update(z, 0.05, 3.0);
+        };
+        let mut f = RangeFilter::new(20.0, 0.05).unwrap();
+        for _ in 0..10 {
+            step(&mut f, 20.0);
+        }
+        // One reading a third short (an occluded box): skipped.
+        step(&mut f, 13.0);
+        assert!((f.distance() - 20.0).abs() < 1e-6, "{f:?}");
+        step(&mut f, 20.0);
+        // A lasting change: skipped twice, the third reading in a row restarts the filter on it.
+        for k in 0..RESTART_AFTER {
+            step(&mut f, 30.0);
+            let restarted = k + 1 == RESTART_AFTER;
+            assert_eq!(f.distance() == 30.0, restarted, "reading {k}: {f:?}");
+        }
+        assert_eq!(f.closing_speed(), None, "a restarted filter has no rate yet");
+        // Without the gate the outlier pulls the estimate.
+        let mut f = RangeFilter::new(20.0, 0.05).unwrap();
+        for _ in 0..10 {
+            f.predict(0.1, 2.0);
+            f.update(20.0, 0.05, 0.0);
+        }
+        f.predict(0.1, 2.0);
+        f.update(13.0, 0.05, 0.0);
+        assert!(f.distance() < 19.5, "{f:?}");
     }
 }
