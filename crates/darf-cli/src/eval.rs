@@ -1,13 +1,22 @@
 //! `darf-cli eval kitti DIR`: every ranging method against KITTI labels, side by side.
+//! `darf-cli eval kitti-tracking DIR`: the tracker over a KITTI tracking sequence.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::AtomicBool;
+use std::sync::Arc;
+use std::time::Duration;
 
-use anyhow::{Context, Result};
-use darf_core::eval::{evaluate_kitti, EvalOptions};
-use darf_core::kitti::Dataset;
+use anyhow::{bail, ensure, Context, Result};
+use darf_core::camera::Camera;
+use darf_core::eval::{evaluate_kitti, track_frames, EvalOptions};
+use darf_core::kitti::{read_track_labels, Dataset};
+use darf_core::mot::{evaluate_tracking, TrackingEvalOptions};
+use darf_core::track::Tracker;
 use darf_core::Pipeline;
 
 use darf_core::args::ModelArgs;
+
+use crate::source::{self, Item, Selection};
 
 #[derive(Debug, clap::Args)]
 pub struct Args {
@@ -18,12 +27,15 @@ pub struct Args {
 #[derive(Debug, clap::Subcommand)]
 enum Target {
     /// A folder in KITTI object layout: image_2/, label_2/, calib/.
-    Kitti(KittiArgs),
+    Kitti(CommonArgs),
+    /// A KITTI tracking sequence: video.mp4, label_02/NNNN.txt, calib/NNNN.txt. Scores the
+    /// tracker (MOTA, IDF1, ID switches), its distances and its closing speeds.
+    KittiTracking(CommonArgs),
 }
 
 #[derive(Debug, clap::Args)]
-struct KittiArgs {
-    /// The KITTI-layout folder.
+struct CommonArgs {
+    /// The dataset folder, in the layout of the target.
     dir: PathBuf,
 
     /// Print one JSON object instead of the table.
@@ -43,13 +55,33 @@ struct KittiArgs {
 }
 
 pub fn run(args: Args) -> Result<std::process::ExitCode> {
-    let Target::Kitti(args) = args.target;
+    match args.target {
+        Target::Kitti(args) => kitti(args),
+        Target::KittiTracking(args) => kitti_tracking(args),
+    }
+}
+
+/// The camera height: the option's, else the configured camera's, else KITTI's 1.65 m.
+fn camera_height(args: &CommonArgs, config: &darf_core::Config) -> f64 {
+    args.models.camera_height.or(config.camera.as_ref().map(|c| c.height_m)).unwrap_or(1.65)
+}
+
+fn print_report<T: serde::Serialize>(json: bool, report: &T, table: impl FnOnce() -> String) -> Result<()> {
+    if json {
+        println!("{}", serde_json::to_string_pretty(report)?);
+    } else {
+        print!("{}", table());
+    }
+    Ok(())
+}
+
+fn kitti(args: CommonArgs) -> Result<std::process::ExitCode> {
     let mut config = args.models.config()?;
     // The intrinsics come from each frame's calibration file; the camera section only gives the height.
-    let height = args.models.camera_height.or(config.camera.as_ref().map(|c| c.height_m)).unwrap_or(1.65);
+    let height = camera_height(&args, &config);
     config.camera = None;
     let dataset = Dataset::open(&args.dir)?;
-    anyhow::ensure!(!dataset.stems.is_empty(), "{}: no images in image_2/", args.dir.display());
+    ensure!(!dataset.stems.is_empty(), "{}: no images in image_2/", args.dir.display());
     let mut pipeline = Pipeline::new(&config).context("loading models")?;
     let options = EvalOptions { camera_height_m: height, max_frames: args.max_frames, ..EvalOptions::default() };
     let bar = crate::progress::frames(dataset.stems.len() as u64, args.quiet);
@@ -58,10 +90,91 @@ pub fn run(args: Args) -> Result<std::process::ExitCode> {
         bar.set_message(stem.to_owned());
     })?;
     bar.finish_and_clear();
-    if args.json {
-        println!("{}", serde_json::to_string_pretty(&report)?);
-    } else {
-        print!("{}", report.table());
+    print_report(args.json, &report, || report.table())?;
+    Ok(std::process::ExitCode::SUCCESS)
+}
+
+/// A tracking sequence's files: `video.mp4`, its one label file in `label_02/` and the
+/// calibration file of the same name in `calib/`.
+struct Sequence {
+    video: PathBuf,
+    labels: PathBuf,
+    calib: PathBuf,
+}
+
+impl Sequence {
+    fn find(dir: &Path) -> Result<Self> {
+        const LAYOUT: &str = "a KITTI tracking sequence folder holds video.mp4, label_02/NNNN.txt and calib/NNNN.txt";
+        ensure!(dir.is_dir(), "{}: not a folder ({LAYOUT})", dir.display());
+        let video = dir.join("video.mp4");
+        ensure!(video.is_file(), "{}: missing ({LAYOUT})", video.display());
+        let label_dir = dir.join("label_02");
+        let labels: Vec<PathBuf> = match std::fs::read_dir(&label_dir) {
+            Ok(entries) => entries
+                .filter_map(|e| e.ok().map(|e| e.path()))
+                .filter(|p| p.is_file() && p.extension().is_some_and(|e| e == "txt"))
+                .collect(),
+            Err(e) => bail!("{}: cannot list the labels: {e} ({LAYOUT})", label_dir.display()),
+        };
+        let labels = match <[PathBuf; 1]>::try_from(labels) {
+            Ok([one]) => one,
+            Err(v) if v.is_empty() => bail!("{}: no label file (.txt) ({LAYOUT})", label_dir.display()),
+            Err(v) => bail!("{}: {} label files, expected the one of this sequence", label_dir.display(), v.len()),
+        };
+        let name = labels.file_name().context("label file without a name")?;
+        let calib = dir.join("calib").join(name);
+        ensure!(calib.is_file(), "{}: missing, the calibration for {} ({LAYOUT})", calib.display(), labels.display());
+        Ok(Sequence { video, labels, calib })
     }
+}
+
+fn kitti_tracking(args: CommonArgs) -> Result<std::process::ExitCode> {
+    let mut config = args.models.config()?;
+    ensure!(config.tracker.enabled, "eval kitti-tracking scores the tracker: with --no-track (or tracker.enabled = false) there is nothing to evaluate");
+    let sequence = Sequence::find(&args.dir)?;
+    let labels = read_track_labels(&sequence.labels)?;
+    // The sequence's own camera, so that ground-plane and fused ranging work.
+    let camera = Camera::from_kitti_calib(&sequence.calib, camera_height(&args, &config))?;
+    config.camera = None;
+
+    let video = sequence.video.to_string_lossy().into_owned();
+    let selection = Selection { start: 0, every: 1, max: args.max_frames.map(|n| n as u64) };
+    let (info, items) = source::open(&video, selection, Duration::from_secs(10), Arc::new(AtomicBool::new(false)))?;
+    let mut pipeline = Pipeline::new(&config).context("loading models")?;
+    pipeline.set_camera(Some(camera))?;
+    let mut tracker = Tracker::new(config.tracker.clone());
+
+    let bar = crate::progress::frames(info.frames.map_or(0, |n| selection.count(n)), args.quiet);
+    let frame_ms = 1e3 / info.fps.unwrap_or(10.0);
+    // Undecodable frames are skipped (the evaluation scores only the frames it is given); a
+    // video that breaks off is an error.
+    let mut broke_off = None;
+    let frames = items
+        .map_while(|item| match item {
+            Ok(Item::Frame { index, timestamp_ms, image, .. }) => {
+                Some(Some((index, timestamp_ms.unwrap_or(index as f64 * frame_ms), image)))
+            }
+            Ok(Item::Failed(f)) => {
+                bar.suspend(|| eprintln!("warning: {}: frame {} skipped: {}", f.source, f.index, f.error));
+                bar.inc(1);
+                Some(None)
+            }
+            Err(e) => {
+                broke_off = Some(e);
+                None
+            }
+        })
+        .flatten();
+    let tracked = track_frames(&mut pipeline, &mut tracker, &video, frames, |r| {
+        bar.inc(1);
+        bar.set_message(format!("frame {}", r.frame));
+    })?;
+    bar.finish_and_clear();
+    if let Some(e) = broke_off {
+        return Err(e.context(format!("{video}: the video broke off after {} frame(s)", tracked.len())));
+    }
+    ensure!(!tracked.is_empty(), "{video}: no frame could be decoded");
+    let report = evaluate_tracking(&labels, &tracked, &TrackingEvalOptions::default());
+    print_report(args.json, &report, || report.table())?;
     Ok(std::process::ExitCode::SUCCESS)
 }

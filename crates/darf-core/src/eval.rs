@@ -7,6 +7,7 @@
 
 use std::collections::BTreeMap;
 
+use image::RgbImage;
 use serde::{Deserialize, Serialize};
 
 use crate::camera::Camera;
@@ -14,8 +15,11 @@ use crate::error::Result;
 use crate::geometry::BBox;
 use crate::input::read_image;
 use crate::kitti::{is_evaluated, match_detections, read_labels, Dataset};
+use crate::mot::TrackedFrame;
+use crate::output::FrameResult;
 use crate::pipeline::Pipeline;
 use crate::ranging::{ObjectStatistic, Ranger, RangingConfig, RangingMethod};
+use crate::track::Tracker;
 
 /// Error statistics of one method over a set of objects; `None` where the set is empty.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -234,6 +238,29 @@ pub fn evaluate_kitti(
         missing,
     };
     Ok((report, objects))
+}
+
+/// Runs a sequence's frames, `(index, timestamp_ms, image)` in order, through the pipeline and
+/// one tracker, for [`crate::mot::evaluate_tracking`] (`source` names them in errors): one [`TrackedFrame`] per frame given (its
+/// tracked detections only, at the frame's own timestamp), in the same order. `progress` sees
+/// each frame's tracked result. A frame left out (one that could not be decoded) is simply a
+/// longer step for the tracker and a frame the evaluation does not score.
+pub fn track_frames(
+    pipeline: &mut Pipeline,
+    tracker: &mut Tracker,
+    source: &str,
+    frames: impl IntoIterator<Item = (u64, f64, RgbImage)>,
+    mut progress: impl FnMut(&FrameResult),
+) -> Result<Vec<TrackedFrame>> {
+    let mut out = Vec::new();
+    for (index, timestamp_ms, image) in frames {
+        let mut result = pipeline.process(&image, index, source)?;
+        result.timestamp_ms = Some(timestamp_ms);
+        tracker.track_result(&mut result, timestamp_ms / 1e3);
+        progress(&result);
+        out.push(TrackedFrame::from_result(&result, timestamp_ms / 1e3));
+    }
+    Ok(out)
 }
 
 impl EvalReport {

@@ -25,7 +25,10 @@
 //! **Matching.** Per frame, a ground-truth object keeps the prediction it was last matched to
 //! while their IoU stays ≥ 0.5 (the CLEAR-MOT rule, which keeps a brief overlap from stealing an
 //! established track); the rest are matched by an optimal assignment (Hungarian) that maximises
-//! the number of pairs with IoU ≥ 0.5, then their total IoU. An ID switch is a matched object whose
+//! the number of pairs with IoU ≥ 0.5, then their total IoU. Ignored labels take part in that
+//! assignment, as in the devkit, and a prediction assigned to one is ignored: a car in front of
+//! an occluded one is not scored as the occluded car because its box happens to overlap that
+//! label by half while the car's own label is ignored (truncated, say). An ID switch is a matched object whose
 //! prediction's id differs from the one it was last matched to (also across a gap); a
 //! fragmentation is a tracked stretch of an object interrupted by misses and later resumed.
 
@@ -37,6 +40,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::geometry::BBox;
 use crate::kitti::{kitti_classes_for, TrackLabel};
+use crate::output::FrameResult;
 
 /// One tracked object of one frame, as the tracker reports it.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -62,6 +66,27 @@ pub struct TrackedFrame {
     /// over these, so they are the times the tracker itself saw.
     pub timestamp_s: f64,
     pub objects: Vec<TrackedObject>,
+}
+
+impl TrackedFrame {
+    /// The tracked detections of a frame's result (those with a track id), at `timestamp_s`.
+    pub fn from_result(result: &FrameResult, timestamp_s: f64) -> Self {
+        let objects = result
+            .detections
+            .iter()
+            .filter_map(|d| {
+                Some(TrackedObject {
+                    track_id: d.track_id?,
+                    class: d.class.clone(),
+                    bbox: d.bbox,
+                    distance_raw_m: d.distance_raw_m,
+                    distance_m: d.distance_m,
+                    closing_speed_mps: d.closing_speed_mps,
+                })
+            })
+            .collect();
+        TrackedFrame { frame: result.frame, timestamp_s, objects }
+    }
 }
 
 /// How to evaluate; the defaults follow KITTI's tracking devkit where it has a rule.
@@ -232,6 +257,12 @@ pub fn evaluate_tracking(labels: &[TrackLabel], frames: &[TrackedFrame], options
         let iou = l.bbox.iou(&o.bbox);
         (iou >= options.min_iou && class_compatible(&l.class, &o.class)).then_some(iou)
     };
+    // An ignored label of an unscored class (Tram, Misc) may cover a prediction of any class.
+    let ignored_iou = |l: &TrackLabel, o: &TrackedObject| {
+        let iou = l.bbox.iou(&o.bbox);
+        let any_class = !SCORED_CLASSES.contains(&l.class.as_str());
+        (iou >= options.min_iou && (any_class || class_compatible(&l.class, &o.class))).then_some(iou)
+    };
 
     let (mut tp, mut fp, mut fn_, mut idsw, mut ignored_gt, mut ignored_pred) = (0, 0, 0, 0, 0, 0);
     // Each labelled track's last matched prediction id, and whether it was tracked, frame by frame.
@@ -260,14 +291,27 @@ pub fn evaluate_tracking(labels: &[TrackLabel], frames: &[TrackedFrame], options
                 taken[p] = true;
             }
         }
+        // Ignored labels take part in the assignment too, so that a prediction on one is not
+        // handed to a neighbour it barely overlaps; whatever they get is ignored.
         let free_g: Vec<usize> = (0..scored.len()).filter(|&g| pred_of[g].is_none()).collect();
         let free_p: Vec<usize> = (0..preds.len()).filter(|&p| !taken[p]).collect();
         let weight = |i: usize, j: usize| {
-            iou_if_compatible(scored[free_g[i]], preds[free_p[j]]).map_or(0, |iou| PAIR_WEIGHT + (f64::from(iou) * 1e6) as i64)
+            let o = preds[free_p[j]];
+            let iou = match free_g.get(i) {
+                Some(&g) => iou_if_compatible(scored[g], o),
+                None => ignored_iou(ignored[i - free_g.len()], o),
+            };
+            iou.map_or(0, |iou| PAIR_WEIGHT + (f64::from(iou) * 1e6) as i64)
         };
-        for (i, j) in assign(free_g.len(), free_p.len(), weight) {
-            pred_of[free_g[i]] = Some(free_p[j]);
-            taken[free_p[j]] = true;
+        let mut on_ignored = vec![false; preds.len()];
+        for (i, j) in assign(free_g.len() + ignored.len(), free_p.len(), weight) {
+            match free_g.get(i) {
+                Some(&g) => {
+                    pred_of[g] = Some(free_p[j]);
+                    taken[free_p[j]] = true;
+                }
+                None => on_ignored[free_p[j]] = true,
+            }
         }
 
         for (g, l) in scored.iter().enumerate() {
@@ -299,12 +343,10 @@ pub fn evaluate_tracking(labels: &[TrackLabel], frames: &[TrackedFrame], options
         let mut scored_preds = Vec::new();
         for (p, o) in preds.iter().enumerate() {
             let ignore = !taken[p]
-                && (o.bbox.height() < options.min_height_px
+                && (on_ignored[p]
+                    || o.bbox.height() < options.min_height_px
                     || dont_care.iter().any(|d| share_inside(&o.bbox, &d.bbox) >= options.min_region_share)
-                    || ignored.iter().any(|l| {
-                        let any_class = !SCORED_CLASSES.contains(&l.class.as_str());
-                        l.bbox.iou(&o.bbox) >= options.min_iou && (any_class || class_compatible(&l.class, &o.class))
-                    })
+                    || ignored.iter().any(|l| ignored_iou(l, o).is_some())
                     || cyclists.iter().any(|c| class_compatible("Cyclist", &o.class) && share_inside(&o.bbox, &c.bbox) >= options.min_region_share));
             if ignore {
                 ignored_pred += 1;
@@ -526,6 +568,18 @@ mod tests {
         let r = eval(&labels, &frames(1, |_| vec![obj(7, "car", B), obj(8, "bus", A)]));
         assert_eq!((r.gt_objects, r.ignored_gt_objects, r.false_positives, r.false_negatives, r.ignored_predictions), (0, 4, 0, 0, 2));
         assert_eq!((r.mota, r.idf1), (None, None));
+    }
+
+    #[test]
+    fn a_prediction_on_an_ignored_label_is_not_given_to_its_neighbour() {
+        // A car (track 0) tracked as 7; then 7 is gone and 8 sits on a truncated car (ignored)
+        // in front of it, overlapping track 0's box by 0.69 but the truncated car's by 0.96.
+        let front = [120.0, 100.0, 220.0, 200.0];
+        let mut labels = vec![label(0, 0, "Car", A, 20.0), label(1, 0, "Car", A, 20.0), label(1, 1, "Car", front, 10.0)];
+        labels[2].truncated = 1;
+        let r = eval(&labels, &frames(2, |f| if f == 0 { vec![obj(7, "car", A)] } else { vec![obj(8, "car", [118.0, 100.0, 218.0, 200.0])] }));
+        assert_eq!((r.true_positives, r.false_negatives, r.false_positives, r.ignored_predictions), (1, 1, 0, 1), "{r:?}");
+        assert_eq!(r.id_switches, 0);
     }
 
     #[test]
