@@ -18,6 +18,10 @@ pub struct DetectCost {
     pub input_pixels: u64,
 }
 
+/// A detector run's fixed cost, in network input pixels: on YOLOv8n on 2 cores a run costs
+/// about 0.13 ms per thousand input pixels plus about 1.5 ms (measured from 64×64 to 640×384).
+const RUN_COST_INPUT_PX: u64 = 11_000;
+
 /// The full-frame baseline: the whole frame, rectangular letterbox with the long side at `imgsz`.
 pub fn detect_full(
     detector: &mut dyn Detector,
@@ -42,9 +46,27 @@ pub fn detect_in_roi(
 ) -> Result<(Vec<Detection>, DetectCost)> {
     let shape = detector.input_shape();
     let scale = shape.frame_scale(frame.width(), frame.height(), imgsz);
+    // Crops round up to the stride and each run has its fixed cost: where they would cost as
+    // much as the whole frame, one full-frame run does it, filtered by the mask all the same.
+    let full = shape.size_for(frame.width(), frame.height(), scale);
+    let full_px = full.0 as u64 * full.1 as u64;
+    let crops_px: u64 = roi
+        .boxes
+        .iter()
+        .map(|b| {
+            let (x0, y0, x1, y1) = b.pixel_range(frame.width(), frame.height());
+            let (w, h) = shape.size_for(x1 - x0, y1 - y0, scale);
+            w as u64 * h as u64 + RUN_COST_INPUT_PX
+        })
+        .sum();
+    let boxes = if crops_px >= full_px + RUN_COST_INPUT_PX {
+        vec![crate::geometry::BBox::new(0.0, 0.0, frame.width() as f32, frame.height() as f32)]
+    } else {
+        roi.boxes.clone()
+    };
     let mut all = Vec::new();
     let mut cost = DetectCost::default();
-    for b in &roi.boxes {
+    for b in &boxes {
         let (x0, y0, x1, y1) = b.pixel_range(frame.width(), frame.height());
         let (cw, ch) = (x1 - x0, y1 - y0);
         if cw < 2 || ch < 2 {

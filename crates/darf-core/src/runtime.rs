@@ -30,14 +30,15 @@ pub struct RuntimeConfig {
     pub optimization: Optimization,
     /// Plan each input shape's memory once and reuse the plan on later runs.
     pub memory_pattern: bool,
-    /// Idle intra-op threads spin before they sleep: quicker to pick up the next operator, but
-    /// the spinning takes cores away from a stage running beside it.
+    /// Idle intra-op threads spin before they sleep. Off by default: the depth net's and the
+    /// detector's pools take turns, and each one's spinning took the cores the other needed
+    /// (spinning on made the pipeline 20–28 % slower on 2 cores).
     pub spinning: bool,
 }
 
 impl Default for RuntimeConfig {
     fn default() -> Self {
-        RuntimeConfig { intra_threads: 0, optimization: Optimization::All, memory_pattern: true, spinning: true }
+        RuntimeConfig { intra_threads: 0, optimization: Optimization::All, memory_pattern: true, spinning: false }
     }
 }
 
