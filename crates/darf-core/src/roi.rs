@@ -20,7 +20,7 @@ pub struct DetectCost {
 
 /// A detector run's fixed cost, in network input pixels: on YOLOv8n on 2 cores a run costs
 /// about 0.13 ms per thousand input pixels plus about 1.5 ms (measured from 64×64 to 640×384).
-const RUN_COST_INPUT_PX: u64 = 11_000;
+const RUN_COST_INPUT_PX: u64 = 4_000;
 
 /// The full-frame baseline: the whole frame, rectangular letterbox with the long side at `imgsz`.
 pub fn detect_full(
