@@ -133,3 +133,59 @@ pub fn class_rgb(class_id: usize) -> [u8; 3] {
     let c = colorous::CATEGORY10[class_id % colorous::CATEGORY10.len()];
     [c.r, c.g, c.b]
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn det(track_id: Option<u64>, ttc_s: Option<f32>) -> RangedDetection {
+        RangedDetection {
+            class_id: 2,
+            class: "car".into(),
+            confidence: 0.875,
+            bbox: BBox::new(10.0, 20.0, 60.0, 50.0),
+            relative_depth: 0.3,
+            distance_m: Some(12.34),
+            distance_raw_m: Some(12.5),
+            track_id,
+            closing_speed_mps: ttc_s.map(|t| 12.34 / t),
+            ttc_s,
+            ttc_source: None,
+        }
+    }
+
+    #[test]
+    fn labels_show_the_track_and_time_to_collision_when_known() {
+        assert_eq!(label(&det(None, None)), "car 0.88 12.3m");
+        assert_eq!(label(&det(Some(7), None)), "#7 car 0.88 12.3m");
+        assert_eq!(label(&det(Some(7), Some(2.46))), "#7 car 0.88 12.3m TTC 2.5s");
+    }
+
+    #[test]
+    fn objects_closing_in_under_the_threshold_are_warnings() {
+        assert_eq!(style(&det(Some(1), Some(2.9)), 3.0), (WARNING_RGB, 4));
+        assert_eq!(style(&det(Some(1), Some(3.1)), 3.0), (class_rgb(2), 2));
+        assert_eq!(style(&det(Some(1), None), 3.0), (class_rgb(2), 2));
+        // The warning box is drawn in the warning colour on the annotated frame.
+        let frame = RgbImage::new(80, 60);
+        let result = FrameResult {
+            frame: 0,
+            source: "test".into(),
+            timestamp_ms: Some(0.0),
+            width: 80,
+            height: 60,
+            roi: crate::output::RoiSummary { boxes: vec![], fraction: 0.0 },
+            detections: vec![det(Some(1), Some(1.0))],
+            ranging: crate::ranging::RangingInfo {
+                method: "depth-metric".into(),
+                model: None,
+                statistic: None,
+                fallback_from: None,
+                road_fit: None,
+            },
+            timings_ms: Default::default(),
+        };
+        let out = annotate(&frame, &result, 3.0);
+        assert_eq!(out.get_pixel(35, 49).0, WARNING_RGB, "bottom edge of the box");
+    }
+}

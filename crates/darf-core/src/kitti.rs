@@ -44,41 +44,75 @@ impl Label {
 
 /// Parses a label file's text; `path` only names the file in errors.
 pub fn parse_labels(text: &str, path: &Path) -> Result<Vec<Label>> {
-    let mut labels = Vec::new();
-    for (i, line) in text.lines().enumerate() {
-        let n = i + 1;
-        if line.trim().is_empty() {
-            continue;
-        }
-        let bad = |detail: String| Error::Parse { path: path.to_owned(), line: n, detail };
-        let f: Vec<&str> = line.split_whitespace().collect();
-        if f.len() != 15 && f.len() != 16 {
-            return Err(bad(format!("expected 15 fields (16 with a score), found {}", f.len())));
-        }
-        let num = |k: usize, name: &str| {
-            f[k].parse::<f32>()
-                .ok()
-                .filter(|v| v.is_finite())
-                .ok_or_else(|| bad(format!("field {} ({name}) is `{}`, not a number", k + 1, f[k])))
-        };
-        let occluded = f[2].parse::<i32>().map_err(|_| bad(format!("field 3 (occluded) is `{}`, not an integer", f[2])))?;
-        let bbox = BBox::new(num(4, "left")?, num(5, "top")?, num(6, "right")?, num(7, "bottom")?);
-        let class = f[0].to_owned();
-        if class != "DontCare" && (bbox.width() <= 0.0 || bbox.height() <= 0.0) {
-            return Err(bad(format!("box [{}, {}, {}, {}] is empty", bbox.x1, bbox.y1, bbox.x2, bbox.y2)));
-        }
-        labels.push(Label {
-            class,
-            truncated: num(1, "truncated")?,
-            occluded,
-            bbox,
-            dimensions: [num(8, "height")?, num(9, "width")?, num(10, "length")?],
-            location: [num(11, "x")?, num(12, "y")?, num(13, "z")?],
-            rotation_y: num(14, "rotation_y")?,
-            line: n,
-        });
+    label_lines(text, path, 15)
+        .map(|fields| {
+            let f = fields?;
+            let occluded = f.int(2, "occluded")? as i32;
+            let bbox = f.bbox(4)?;
+            let class = f.text(0).to_owned();
+            if class != "DontCare" && (bbox.width() <= 0.0 || bbox.height() <= 0.0) {
+                return Err(f.bad(format!("box [{}, {}, {}, {}] is empty", bbox.x1, bbox.y1, bbox.x2, bbox.y2)));
+            }
+            Ok(Label {
+                class,
+                truncated: f.num(1, "truncated")?,
+                occluded,
+                bbox,
+                dimensions: [f.num(8, "height")?, f.num(9, "width")?, f.num(10, "length")?],
+                location: [f.num(11, "x")?, f.num(12, "y")?, f.num(13, "z")?],
+                rotation_y: f.num(14, "rotation_y")?,
+                line: f.line,
+            })
+        })
+        .collect()
+}
+
+/// One line of a label file split into fields; its errors name the file, the line and the field.
+struct Fields<'a> {
+    fields: Vec<&'a str>,
+    path: &'a Path,
+    line: usize,
+}
+
+impl<'a> Fields<'a> {
+    fn bad(&self, detail: String) -> Error {
+        Error::Parse { path: self.path.to_owned(), line: self.line, detail }
     }
-    Ok(labels)
+
+    fn text(&self, k: usize) -> &'a str {
+        self.fields[k]
+    }
+
+    fn num(&self, k: usize, name: &str) -> Result<f32> {
+        let v = self.fields[k];
+        v.parse::<f32>()
+            .ok()
+            .filter(|v| v.is_finite())
+            .ok_or_else(|| self.bad(format!("field {} ({name}) is `{v}`, not a number", k + 1)))
+    }
+
+    /// An integer that fits an `i32` (the file's integer fields all do).
+    fn int(&self, k: usize, name: &str) -> Result<i64> {
+        let v = self.fields[k];
+        v.parse::<i32>().map(i64::from).map_err(|_| self.bad(format!("field {} ({name}) is `{v}`, not an integer", k + 1)))
+    }
+
+    /// `left top right bottom` from field `k` on.
+    fn bbox(&self, k: usize) -> Result<BBox> {
+        Ok(BBox::new(self.num(k, "left")?, self.num(k + 1, "top")?, self.num(k + 2, "right")?, self.num(k + 3, "bottom")?))
+    }
+}
+
+/// The non-empty lines of a label file, each with `count` fields (`count + 1` with a score).
+fn label_lines<'a>(text: &'a str, path: &'a Path, count: usize) -> impl Iterator<Item = Result<Fields<'a>>> + 'a {
+    text.lines().enumerate().filter(|(_, line)| !line.trim().is_empty()).map(move |(i, line)| {
+        let f = Fields { fields: line.split_whitespace().collect(), path, line: i + 1 };
+        if f.fields.len() == count || f.fields.len() == count + 1 {
+            Ok(f)
+        } else {
+            Err(f.bad(format!("expected {count} fields ({} with a score), found {}", count + 1, f.fields.len())))
+        }
+    })
 }
 
 /// Reads a `label_2` file.
@@ -125,54 +159,34 @@ impl TrackLabel {
 /// Parses a tracking label file's text (17 fields a line, 18 with a score); `path` only names
 /// the file in errors.
 pub fn parse_track_labels(text: &str, path: &Path) -> Result<Vec<TrackLabel>> {
-    let mut labels = Vec::new();
-    for (i, line) in text.lines().enumerate() {
-        let n = i + 1;
-        if line.trim().is_empty() {
-            continue;
-        }
-        let bad = |detail: String| Error::Parse { path: path.to_owned(), line: n, detail };
-        let f: Vec<&str> = line.split_whitespace().collect();
-        if f.len() != 17 && f.len() != 18 {
-            return Err(bad(format!("expected 17 fields (18 with a score), found {}", f.len())));
-        }
-        let num = |k: usize, name: &str| {
-            f[k].parse::<f32>()
-                .ok()
-                .filter(|v| v.is_finite())
-                .ok_or_else(|| bad(format!("field {} ({name}) is `{}`, not a number", k + 1, f[k])))
-        };
-        let int = |k: usize, name: &str| {
-            f[k].parse::<i64>().map_err(|_| bad(format!("field {} ({name}) is `{}`, not an integer", k + 1, f[k])))
-        };
-        let frame = u64::try_from(int(0, "frame")?).map_err(|_| bad(format!("frame `{}` is negative", f[0])))?;
-        let track_id = int(1, "track id")?;
-        let class = f[2].to_owned();
-        let dont_care = class == "DontCare";
-        if (track_id < 0 && !dont_care) || track_id < -1 {
-            return Err(bad(format!("track id {track_id} (only DontCare regions have −1)")));
-        }
-        let grade = |k: usize, name: &str| {
-            int(k, name).and_then(|v| i32::try_from(v).map_err(|_| bad(format!("field {} ({name}) `{v}` is out of range", k + 1))))
-        };
-        let bbox = BBox::new(num(6, "left")?, num(7, "top")?, num(8, "right")?, num(9, "bottom")?);
-        if !dont_care && (bbox.width() <= 0.0 || bbox.height() <= 0.0) {
-            return Err(bad(format!("box [{}, {}, {}, {}] is empty", bbox.x1, bbox.y1, bbox.x2, bbox.y2)));
-        }
-        labels.push(TrackLabel {
-            frame,
-            track_id,
-            class,
-            truncated: grade(3, "truncated")?,
-            occluded: grade(4, "occluded")?,
-            bbox,
-            dimensions: [num(10, "height")?, num(11, "width")?, num(12, "length")?],
-            location: [num(13, "x")?, num(14, "y")?, num(15, "z")?],
-            rotation_y: num(16, "rotation_y")?,
-            line: n,
-        });
-    }
-    Ok(labels)
+    label_lines(text, path, 17)
+        .map(|fields| {
+            let f = fields?;
+            let frame = u64::try_from(f.int(0, "frame")?).map_err(|_| f.bad(format!("frame `{}` is negative", f.text(0))))?;
+            let track_id = f.int(1, "track id")?;
+            let class = f.text(2).to_owned();
+            let dont_care = class == "DontCare";
+            if (track_id < 0 && !dont_care) || track_id < -1 {
+                return Err(f.bad(format!("track id {track_id} (only DontCare regions have −1)")));
+            }
+            let bbox = f.bbox(6)?;
+            if !dont_care && (bbox.width() <= 0.0 || bbox.height() <= 0.0) {
+                return Err(f.bad(format!("box [{}, {}, {}, {}] is empty", bbox.x1, bbox.y1, bbox.x2, bbox.y2)));
+            }
+            Ok(TrackLabel {
+                frame,
+                track_id,
+                class,
+                truncated: f.int(3, "truncated")? as i32,
+                occluded: f.int(4, "occluded")? as i32,
+                bbox,
+                dimensions: [f.num(10, "height")?, f.num(11, "width")?, f.num(12, "length")?],
+                location: [f.num(13, "x")?, f.num(14, "y")?, f.num(15, "z")?],
+                rotation_y: f.num(16, "rotation_y")?,
+                line: f.line,
+            })
+        })
+        .collect()
 }
 
 /// Reads a tracking `label_02` file.

@@ -35,12 +35,12 @@
 use std::collections::{BTreeMap, BTreeSet, HashMap};
 use std::fmt;
 
-use pathfinding::prelude::{kuhn_munkres, Matrix};
 use serde::{Deserialize, Serialize};
 
 use crate::geometry::BBox;
 use crate::kitti::{kitti_classes_for, TrackLabel};
 use crate::output::FrameResult;
+use crate::track::assign::assign_weights as assign;
 
 /// One tracked object of one frame, as the tracker reports it.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -173,25 +173,6 @@ const SCORED_CLASSES: [&str; 6] = ["Car", "Van", "Truck", "Pedestrian", "Person_
 
 /// A scored pair's weight: the count of pairs first, then IoU (in millionths).
 const PAIR_WEIGHT: i64 = 1_000_000_000;
-
-/// Maximum-weight one-to-one assignment of rows to columns; the `(row, column)` pairs of
-/// positive weight (zero marks a pair that may not match).
-fn assign(rows: usize, cols: usize, weight: impl Fn(usize, usize) -> i64) -> Vec<(usize, usize)> {
-    if rows == 0 || cols == 0 {
-        return Vec::new();
-    }
-    // `kuhn_munkres` wants no more rows than columns.
-    let transpose = rows > cols;
-    let (r, c) = if transpose { (cols, rows) } else { (rows, cols) };
-    let m = Matrix::from_fn(r, c, |(i, j)| if transpose { weight(j, i) } else { weight(i, j) });
-    let (_, column_of) = kuhn_munkres(&m);
-    column_of
-        .into_iter()
-        .enumerate()
-        .filter(|&(i, j)| m[(i, j)] > 0)
-        .map(|(i, j)| if transpose { (j, i) } else { (i, j) })
-        .collect()
-}
 
 fn median(mut v: Vec<f64>) -> Option<f64> {
     let n = v.len();

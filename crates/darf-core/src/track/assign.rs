@@ -24,6 +24,15 @@ pub(super) fn assign(rows: usize, cols: usize, score: impl Fn(usize, usize) -> O
             _ => 0,
         }
     };
+    assign_weights(rows, cols, weight)
+}
+
+/// Maximum-weight one-to-one assignment of rows to columns on integer weights; the
+/// `(row, column)` pairs of positive weight (0 marks a pair that may not match).
+pub(crate) fn assign_weights(rows: usize, cols: usize, weight: impl Fn(usize, usize) -> i64) -> Vec<(usize, usize)> {
+    if rows == 0 || cols == 0 {
+        return Vec::new();
+    }
     // Kuhn–Munkres wants no more rows than columns: solve the transpose when there are.
     let transposed = rows > cols;
     let weights = if transposed {

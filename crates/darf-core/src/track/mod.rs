@@ -41,7 +41,7 @@
 //! reported only while closing: at least [`TrackerConfig::min_closing_speed_mps`] where the
 //! distance is known, else a growth of at least [`TrackerConfig::min_expansion_rate`].
 
-mod assign;
+pub(crate) mod assign;
 mod kalman;
 mod range;
 
