@@ -86,6 +86,7 @@ fn test_video_gives_38_results_an_mcap_and_an_annotated_mp4() {
     // Message times are the frames' timestamps, and images are JPEG.
     let bytes = std::fs::read(&mcap).unwrap();
     let mut times = Vec::new();
+    let mut tracked_labels = 0;
     for message in mcap::MessageStream::new(&bytes).unwrap() {
         let message = message.unwrap();
         if message.channel.topic == "/camera/image" {
@@ -98,8 +99,12 @@ fn test_video_gives_38_results_an_mcap_and_an_annotated_mp4() {
         if message.channel.topic == "/darf/annotations" {
             let v: serde_json::Value = serde_json::from_slice(&message.data).unwrap();
             assert!(v["points"].as_array().unwrap().iter().all(|p| p["type"] == 2 && p["points"].as_array().unwrap().len() == 4));
+            // Labels of tracked objects start with their id: "#1 car 0.88 19.7m TTC 6.4s".
+            let texts = v["texts"].as_array().unwrap();
+            tracked_labels += texts.iter().filter(|t| t["text"].as_str().unwrap().starts_with('#')).count();
         }
     }
+    assert!(tracked_labels >= 60, "two cars tracked over most of 38 frames, got {tracked_labels} labels with an id");
     assert_eq!(times.len(), 38);
     assert_eq!(times[1] - times[0], 40_000_000);
 
