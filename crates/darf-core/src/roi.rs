@@ -18,8 +18,10 @@ pub struct DetectCost {
     pub input_pixels: u64,
 }
 
-/// A detector run's fixed cost, in network input pixels: on YOLOv8n on 2 cores a run costs
-/// about 0.13 ms per thousand input pixels plus about 1.5 ms (measured from 64×64 to 640×384).
+/// A detector run's fixed cost, in network input pixels. YOLOv8n on 2 cores costs about 0.13 ms
+/// per thousand input pixels plus 1.5 ms a run measured from a 1280×720 frame (64×64 to 640×384
+/// inputs), of which the frame's resize is about 1 ms; a crop's resize is smaller, so about
+/// 0.5 ms, 4000 pixels, remains.
 const RUN_COST_INPUT_PX: u64 = 4_000;
 
 /// The full-frame baseline: the whole frame, rectangular letterbox with the long side at `imgsz`.
