@@ -29,27 +29,10 @@ struct Case {
     merged: Vec<BBox>,
 }
 
-/// The per-working-pixel parameters `DarfFilter::apply` derives from the configuration.
-struct Params {
-    edge_threshold: f32,
-    ground_min_slope: f32,
-    min_component_px: usize,
-}
-
-fn params(filter: &DarfFilter, work: &WorkingNearness) -> Params {
-    let cfg = &filter.config;
-    let (sx, sy) = (work.scale_x, work.scale_y);
-    Params {
-        edge_threshold: cfg.edge_threshold * (sx + sy) * 0.5,
-        ground_min_slope: cfg.ground_min_slope * sy,
-        min_component_px: ((cfg.min_component_px as f32) / (sx * sy)).ceil().max(1.0) as usize,
-    }
-}
-
 fn case(filter: &DarfFilter, id: &'static str, depth: DepthMap) -> Case {
     let cfg = &filter.config;
     let work = filter.nearness(&depth);
-    let p = params(filter, &work);
+    let p = work.step_params(&filter.config);
     let smoothed = smooth::bilateral(&work.data, work.width, cfg.smooth_radius, cfg.smooth_sigma_space, cfg.smooth_sigma_range);
     let edges = edges::sobel_edges(&smoothed, work.width, p.edge_threshold, cfg.edge_floor);
     let mut near: Vec<bool> = smoothed.iter().map(|&n| n >= work.near_min).collect();
@@ -108,7 +91,7 @@ fn darf(c: &mut Criterion) {
 
     let mut group = c.benchmark_group("darf/edges");
     for k in &cases {
-        let p = params(&filter, &k.work);
+        let p = k.work.step_params(&filter.config);
         group.bench_function(k.id, |b| {
             b.iter(|| edges::sobel_edges(black_box(&k.smoothed), k.work.width, p.edge_threshold, cfg.edge_floor))
         });
@@ -118,7 +101,7 @@ fn darf(c: &mut Criterion) {
     // Off by default (`exclude_ground`), measured all the same.
     let mut group = c.benchmark_group("darf/ground");
     for k in &cases {
-        let p = params(&filter, &k.work);
+        let p = k.work.step_params(&filter.config);
         group.bench_function(k.id, |b| {
             b.iter(|| edges::ground(black_box(&k.smoothed), k.work.width, p.ground_min_slope, cfg.edge_floor))
         });
@@ -127,7 +110,7 @@ fn darf(c: &mut Criterion) {
 
     let mut group = c.benchmark_group("darf/components");
     for k in &cases {
-        let p = params(&filter, &k.work);
+        let p = k.work.step_params(&filter.config);
         group.bench_function(k.id, |b| {
             b.iter(|| regions::label(black_box(&k.near), &k.edges, k.work.width, k.work.height, p.min_component_px))
         });

@@ -29,7 +29,7 @@ pub mod smooth;
 
 use serde::{Deserialize, Serialize};
 
-use crate::depth::{normalize_unit, DepthKind, DepthMap};
+use crate::depth::{DepthKind, DepthMap, NearnessScale};
 use crate::geometry::BBox;
 use crate::preprocess::resample_plane;
 
@@ -178,21 +178,20 @@ impl DarfFilter {
     pub fn apply_debug(&self, depth: &DepthMap) -> (Roi, DarfDebug) {
         let cfg = &self.config;
         let work = self.nearness(depth);
-        let (ww, wh, sx, sy) = (work.width, work.height, work.scale_x, work.scale_y);
+        let (ww, wh) = (work.width, work.height);
+        let p = work.step_params(cfg);
 
         let smoothed = smooth::bilateral(&work.data, ww, cfg.smooth_radius, cfg.smooth_sigma_space, cfg.smooth_sigma_range);
-        // Gradient per working pixel; the threshold is per frame pixel.
-        let edges = edges::sobel_edges(&smoothed, ww, cfg.edge_threshold * (sx + sy) * 0.5, cfg.edge_floor);
+        let edges = edges::sobel_edges(&smoothed, ww, p.edge_threshold, cfg.edge_floor);
         let mut near: Vec<bool> = smoothed.iter().map(|&n| n >= work.near_min).collect();
         if cfg.exclude_ground {
-            let ground = edges::ground(&smoothed, ww, cfg.ground_min_slope * sy, cfg.edge_floor);
+            let ground = edges::ground(&smoothed, ww, p.ground_min_slope, cfg.edge_floor);
             for (n, g) in near.iter_mut().zip(&ground) {
                 *n &= !g;
             }
         }
 
-        let min_px = ((cfg.min_component_px as f32) / (sx * sy)).ceil().max(1.0) as usize;
-        let (components, kept) = regions::label(&near, &edges, ww, wh, min_px);
+        let (components, kept) = regions::label(&near, &edges, ww, wh, p.min_component_px);
 
         let boxes = regions::merge_boxes(self.component_boxes(&work, &components, &kept), cfg.box_cost_px.max(0.0));
         let roi = Roi::from_boxes(boxes, depth.width, depth.height);
@@ -271,24 +270,41 @@ pub struct WorkingNearness {
     pub frame_height: u32,
 }
 
+/// The settings that are per frame pixel, turned into working pixels
+/// ([`WorkingNearness::step_params`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct StepParams {
+    /// `edge_threshold` per working pixel of gradient.
+    pub edge_threshold: f32,
+    /// `ground_min_slope` per working row.
+    pub ground_min_slope: f32,
+    /// `min_component_px` in working pixels.
+    pub min_component_px: usize,
+}
+
+impl WorkingNearness {
+    /// `cfg`'s per-frame-pixel settings at this working resolution.
+    pub fn step_params(&self, cfg: &DarfConfig) -> StepParams {
+        let (sx, sy) = (self.scale_x, self.scale_y);
+        StepParams {
+            // The gradient is per working pixel; the threshold is per frame pixel.
+            edge_threshold: cfg.edge_threshold * (sx + sy) * 0.5,
+            ground_min_slope: cfg.ground_min_slope * sy,
+            min_component_px: ((cfg.min_component_px as f32) / (sx * sy)).ceil().max(1.0) as usize,
+        }
+    }
+}
+
 /// The nearness map (SPEC §2.2 normalisation of `values`) and the nearness at or above which
 /// a pixel is near: the configured threshold, or for metric depth the nearness of `near_range_m`.
 fn nearness_and_threshold(values: Vec<f32>, kind: DepthKind, cfg: &DarfConfig) -> (Vec<f32>, f32) {
-    match kind {
-        DepthKind::RelativeInverse => (normalize_unit(values), cfg.near_threshold),
-        DepthKind::Metric => {
-            let inverse: Vec<f32> = values.iter().map(|&z| 1.0 / z.max(1e-3)).collect();
-            let (lo, hi) = inverse
-                .iter()
-                .filter(|v| v.is_finite())
-                .fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), &v| (lo.min(v), hi.max(v)));
-            // n = (1/z − min) / (max − min), so the range's nearness follows from the same bounds.
-            let threshold = if hi > lo {
-                ((1.0 / cfg.near_range_m.max(1e-3) - lo) / (hi - lo)).max(0.0)
-            } else {
-                f32::INFINITY
-            };
-            (normalize_unit(inverse), threshold)
-        }
-    }
+    let scale = NearnessScale::of(&values, kind);
+    let threshold = match kind {
+        DepthKind::RelativeInverse => cfg.near_threshold,
+        // A constant metric map has no nearer part: nothing is near.
+        DepthKind::Metric if scale.is_flat() => f32::INFINITY,
+        // The range's nearness from the same per-frame bounds as the map's.
+        DepthKind::Metric => scale.apply(cfg.near_range_m).max(0.0),
+    };
+    (values.into_iter().map(|v| scale.apply(v)).collect(), threshold)
 }

@@ -19,12 +19,7 @@ pub struct Component {
 }
 
 /// Labels near, non-edge pixels into 4-connected components and keeps those of at least
-/// `min_pixels` pixels.
-pub fn components(near: &[bool], edges: &[bool], width: usize, height: usize, min_pixels: usize) -> Vec<Component> {
-    label(near, edges, width, height, min_pixels).0
-}
-
-/// [`components`], and the mask of the pixels they cover (edge pixels included).
+/// `min_pixels` pixels; also returns the mask of the pixels they cover (edge pixels included).
 pub fn label(near: &[bool], edges: &[bool], width: usize, height: usize, min_pixels: usize) -> (Vec<Component>, Vec<bool>) {
     let inside = |i: usize| near[i] && !edges[i];
     let img = GrayImage::from_fn(width as u32, height as u32, |x, y| {

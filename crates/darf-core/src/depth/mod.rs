@@ -49,16 +49,7 @@ impl DepthMap {
     /// The per-frame map from depth values to nearness, for normalising only the pixels a
     /// caller needs (the boxes of a frame's objects) instead of the whole map.
     pub fn nearness_scale(&self) -> NearnessScale {
-        let kind = self.kind;
-        let (lo, hi) = self
-            .data
-            .iter()
-            .map(|&v| NearnessScale::inverse(kind, v))
-            .filter(|v| v.is_finite())
-            .fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), v| (lo.min(v), hi.max(v)));
-        let range = hi - lo;
-        let range = if range.is_finite() && range > 0.0 { range } else { 0.0 };
-        NearnessScale { kind, lo, range }
+        NearnessScale::of(&self.data, self.kind)
     }
 
     /// The value at frame pixel `(x, y)`.
@@ -76,6 +67,23 @@ pub struct NearnessScale {
 }
 
 impl NearnessScale {
+    /// The scale of a map's `values` of kind `kind` (a whole depth map, or one resampled).
+    pub fn of(values: &[f32], kind: DepthKind) -> Self {
+        let (lo, hi) = values
+            .iter()
+            .map(|&v| Self::inverse(kind, v))
+            .filter(|v| v.is_finite())
+            .fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), v| (lo.min(v), hi.max(v)));
+        let range = hi - lo;
+        let range = if range.is_finite() && range > 0.0 { range } else { 0.0 };
+        NearnessScale { kind, lo, range }
+    }
+
+    /// Whether the map was constant (or had no finite value): every nearness is then 0.
+    pub fn is_flat(&self) -> bool {
+        self.range == 0.0
+    }
+
     fn inverse(kind: DepthKind, v: f32) -> f32 {
         match kind {
             DepthKind::RelativeInverse => v,
@@ -92,23 +100,6 @@ impl NearnessScale {
             0.0
         }
     }
-}
-
-/// Min-max normalisation to `[0, 1]`; a constant map becomes all zeros.
-pub fn normalize_unit(mut values: Vec<f32>) -> Vec<f32> {
-    let (lo, hi) = values
-        .iter()
-        .filter(|v| v.is_finite())
-        .fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), &v| (lo.min(v), hi.max(v)));
-    let range = hi - lo;
-    if !range.is_finite() || range <= 0.0 {
-        values.fill(0.0);
-        return values;
-    }
-    for v in &mut values {
-        *v = if v.is_finite() { (*v - lo) / range } else { 0.0 };
-    }
-    values
 }
 
 /// A depth network.
