@@ -43,7 +43,8 @@ fn ranging(c: &mut Criterion) {
     for (name, i, ranger) in &runs {
         let owned = objects(&outputs[*i]);
         let objects: Vec<(&str, BBox)> = owned.iter().map(|(c, b)| (c.as_str(), *b)).collect();
-        let ranged = ranger.range_frame(&outputs[*i].depth, &objects);
+        let depth = outputs[*i].depth.as_deref().expect("a still image has its depth");
+        let ranged = ranger.range_frame(depth, &objects);
         let found = ranged.ranges.iter().filter(|r| r.distance_m.is_some()).count();
         eprintln!(
             "{name}/{}: {} objects, {found} with metres, method used {}",
@@ -51,7 +52,6 @@ fn ranging(c: &mut Criterion) {
             objects.len(),
             ranged.info.method
         );
-        let depth = &outputs[*i].depth;
         c.benchmark_group(name.as_str())
             .bench_function(frames[*i].id, |b| b.iter(|| ranger.range_frame(black_box(depth), black_box(&objects))));
     }

@@ -36,6 +36,7 @@ fn scene(objects: usize) -> Vec<Vec<TrackInput>> {
                         confidence: if i % 3 == 0 { 0.35 } else { 0.8 } + jitter() * 0.1,
                         class_id: i % 2 * 2,
                         distance_m: Some(z * (1.0 + jitter() * 0.1)),
+                        centre_offset_m: 0.0,
                     }
                 })
                 .collect()

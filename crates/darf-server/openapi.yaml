@@ -47,7 +47,7 @@ components:
     FrameResult:
       description: One frame's result; the full schema is `schema/frame.schema.json` ($defs/result) in the repository.
       type: object
-      required: [frame, source, width, height, roi, detections, ranging, timings_ms]
+      required: [frame, source, width, height, roi, detections, ranging, ran, timings_ms]
       properties:
         frame: { type: integer, minimum: 0, description: "HTTP: the server's request counter; stream: the frame's 0-based position in the stream." }
         source: { type: string, description: "`http`, or `stream-<n>` for stream n." }
@@ -63,24 +63,32 @@ components:
           type: array
           items:
             type: object
-            required: [class_id, class, confidence, bbox, relative_depth, distance_m, distance_raw_m, track_id, closing_speed_mps, ttc_s, ttc_source]
+            required: [class_id, class, confidence, bbox, relative_depth, distance_m, distance_raw_m, track_id, closing_speed_mps, ttc_s, ttc_source, predicted]
             properties:
               class_id: { type: integer }
               class: { type: string }
               confidence: { type: number }
               bbox: { type: array, items: { type: number }, minItems: 4, maxItems: 4, description: "[x1, y1, x2, y2] in frame pixels" }
-              relative_depth: { type: [number, "null"] }
+              relative_depth: { type: [number, "null"], description: "Null on stream frames without depth." }
               distance_m: { type: [number, "null"], description: "Metres from the camera, smoothed along the track when tracked (else the frame's own, `distance_raw_m`)." }
-              distance_raw_m: { type: [number, "null"], description: "This frame's own distance, before smoothing." }
+              distance_raw_m: { type: [number, "null"], description: "This frame's own distance, before smoothing: from the depth map, or on a stream frame without depth the one the track's box scale carries; null for predicted boxes." }
               track_id: { type: [integer, "null"], minimum: 1, description: "Stream only: from 1 in each stream, stable for the object's life and never reused within the stream; null until the track is confirmed, with --no-track, and always for /v1/detect." }
               closing_speed_mps: { type: [number, "null"], description: "Speed towards the camera, m/s, positive when approaching; null when not tracked." }
               ttc_s: { type: [number, "null"], description: "Time to collision, s, only while closing; null otherwise." }
               ttc_source: { enum: [range, scale, fused, null], description: "What ttc_s came from: the range filter, the box's growth, or both." }
+              predicted: { type: boolean, description: "Stream only, true: not detected on this frame but predicted by its track, as the detector did not look there (a far, slow object between keyframes); box, distance, speed and TTC are the track's prediction." }
         ranging:
           type: object
           properties:
             method: { enum: [thesis, depth-metric] }
             model: { type: [string, "null"] }
+        ran:
+          type: object
+          description: "What ran on this frame: HTTP frames get depth and the DARF region; stream frames follow the stream's schedule (`[schedule]`)."
+          required: [depth, detect]
+          properties:
+            depth: { type: boolean, description: "The depth net ran on this frame; otherwise distances come from the tracks." }
+            detect: { enum: [full, roi, none], description: "Where the detector looked: the whole frame, crops, or nowhere." }
         timings_ms:
           type: object
           properties:
@@ -166,8 +174,13 @@ paths:
         --max-body-bytes, or a client that does not read a reply within --io-timeout, ends the
         stream.
 
-        Each stream has its own tracker (unless the server runs with `--no-track`), applied to
-        the results in order: detections get a `track_id` (from 1 in each stream, never reused
+        Each stream has its own schedule (`[schedule]` in the configuration, `--schedule`): by
+        default the depth net and the full-frame detector run every 800 ms of stream time, and in
+        between the detector looks only at crops around near and closing tracks, while far, slow
+        tracks are reported from their prediction (`predicted: true`); `result.ran` says what ran.
+        `--schedule every-frame` runs depth and DARF on every frame. Each stream has its own
+        tracker (unless the server runs with `--no-track`, which also means every frame gets
+        depth), applied to the results in order: detections get a `track_id` (from 1 in each stream, never reused
         within it), the smoothed `distance_m`, `closing_speed_mps` and `ttc_s`. Its clock is the
         client's `timestamp_ms` for each frame, or else the time the server received the frame
         since the stream opened; send timestamps for every frame or for none. Frames dropped in

@@ -70,6 +70,21 @@ struct Report {
     ranging_ms: f64,
     /// depth_ms / yolo_full_ms: how much of `pipeline_ratio` the depth net alone accounts for.
     depth_ratio: f64,
+    /// Video only: the schedule the frames ran under in order (`[schedule] mode`)…
+    #[serde(skip_serializing_if = "Option::is_none")]
+    schedule: Option<&'static str>,
+    /// …the mean wall time of the scheduled pipeline per frame (every stage, tracking included)…
+    #[serde(skip_serializing_if = "Option::is_none")]
+    scheduled_ms_per_frame: Option<f64>,
+    /// …the mean of the full-frame detector alone (d), timed on the same frames…
+    #[serde(skip_serializing_if = "Option::is_none")]
+    detector_ms_per_frame: Option<f64>,
+    /// …and their ratio: below 1, distances, speeds and TTC cost less than plain detection.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    cost_ratio: Option<f64>,
+    /// The scheduled depth pass's mean cost per frame over the detector's.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    scheduled_depth_ratio: Option<f64>,
     /// ONNX Runtime intra-op threads per session (0: its default, one per physical core).
     threads: usize,
     cores: usize,
@@ -81,7 +96,7 @@ struct Report {
 pub fn run(args: Args) -> Result<std::process::ExitCode> {
     ensure!(args.runs > 0, "--runs must be at least 1");
     let config = args.models.config()?;
-    let frames = read_frames(&args.input, args.max_frames)?;
+    let (frames, fps) = read_frames(&args.input, args.max_frames)?;
     let mut pipeline = Pipeline::new(&config).context("loading models")?;
     let depth_model = config.depth_model_path().display().to_string();
     let detector = config.detector_model_path().display().to_string();
@@ -93,16 +108,20 @@ pub fn run(args: Args) -> Result<std::process::ExitCode> {
     let ms = |d: Duration| d.as_secs_f64() * 1e3;
 
     // Warm-up: the first run of each session allocates its buffers.
-    if let Some((source, frame)) = frames.first() {
+    if let Some((source, frame, _)) = frames.first() {
         pipeline.process_with(frame, 0, source, &with_darf)?;
         pipeline.process_with(frame, 0, source, &without)?;
     }
 
     let mut s = Samples::default();
     let mut roi_sum = 0.0;
+    let video = fps.is_some();
+    let mut schedule = pipeline.scheduler();
+    let (mut scheduled_sum, mut scheduled_depth_sum, mut detector_sum) = (0.0, 0.0, 0.0);
     let bar = crate::progress::frames((frames.len() * args.runs) as u64, args.json);
     for run in 0..args.runs {
-        for (i, (source, frame)) in frames.iter().enumerate() {
+        schedule.reset();
+        for (i, (source, frame, t)) in frames.iter().enumerate() {
             // Alternate the order so neither pipeline always runs on a warmer cache.
             let darf_first = (run + i) % 2 == 0;
             let mut time_pipeline = |options: &FrameOptions| -> Result<_> {
@@ -117,9 +136,17 @@ pub fn run(args: Args) -> Result<std::process::ExitCode> {
                 let e = time_pipeline(&without)?;
                 (time_pipeline(&with_darf)?, e)
             };
+            if video {
+                // The frames in order under the schedule, beside the same frame's other runs.
+                let start = Instant::now();
+                let out = pipeline.process_scheduled(frame, i as u64, *t, source, &FrameOptions::default(), &mut schedule)?;
+                scheduled_sum += ms(start.elapsed());
+                scheduled_depth_sum += out.result.timings_ms.depth;
+            }
             let start = Instant::now();
             detect_full(pipeline.detector(), frame, imgsz, &thresholds)?;
             let d = ms(start.elapsed());
+            detector_sum += d;
 
             s.detect_full.push(nodarf.timings_ms.detect);
             s.detect_roi.push(darf.timings_ms.detect);
@@ -140,6 +167,8 @@ pub fn run(args: Args) -> Result<std::process::ExitCode> {
     let (a, b) = (median(&mut s.detect_full), median(&mut s.detect_roi));
     let (c, d, e) = (median(&mut s.pipeline), median(&mut s.yolo), median(&mut s.nodarf));
     let depth_ms = median(&mut s.depth);
+    let n = (frames.len() * args.runs) as f64;
+    let (scheduled, detector_mean) = (scheduled_sum / n, detector_sum / n);
     let report = Report {
         frames: frames.len(),
         runs: args.runs,
@@ -157,6 +186,11 @@ pub fn run(args: Args) -> Result<std::process::ExitCode> {
         darf_ms: median(&mut s.darf),
         ranging_ms: median(&mut s.ranging),
         depth_ratio: depth_ms / d,
+        schedule: video.then(|| schedule.mode().as_str()),
+        scheduled_ms_per_frame: video.then_some(scheduled),
+        detector_ms_per_frame: video.then_some(detector_mean),
+        cost_ratio: video.then_some(scheduled / detector_mean),
+        scheduled_depth_ratio: video.then_some(scheduled_depth_sum / n / detector_mean),
         threads: config.runtime.intra_threads,
         cores: std::thread::available_parallelism().map_or(1, |n| n.get()),
         cpu: cpu_model(),
@@ -183,23 +217,25 @@ struct Samples {
     ranging: Vec<f64>,
 }
 
-/// Decodes the frames up front, so decoding is outside every timing.
-fn read_frames(input: &str, max: u64) -> Result<Vec<(String, RgbImage)>> {
+/// Decodes the frames up front, so decoding is outside every timing: each with its name and
+/// its time in seconds; the frame rate for a video.
+fn read_frames(input: &str, max: u64) -> Result<(Vec<(String, RgbImage, f64)>, Option<f64>)> {
     let selection = Selection { start: 0, every: 1, max: Some(max) };
-    let (_, items) = source::open(input, selection, Duration::from_secs(30), Arc::new(AtomicBool::new(false)))?;
+    let (info, items) = source::open(input, selection, Duration::from_secs(30), Arc::new(AtomicBool::new(false)))?;
+    let frame_s = 1.0 / info.fps.unwrap_or(1.0);
     let mut frames = Vec::new();
     for item in items {
         match item? {
-            Item::Frame { source, image, index, .. } => {
+            Item::Frame { source, image, index, timestamp_ms } => {
                 // A video's frames share its name; tell them apart by index.
                 let name = if source == input { format!("{source}#{index}") } else { source };
-                frames.push((name, image));
+                frames.push((name, image, timestamp_ms.map_or(index as f64 * frame_s, |ms| ms / 1e3)));
             }
             Item::Failed(f) => tracing::warn!(frame = f.index, source = %f.source, "skipped: {}", f.error),
         }
     }
     ensure!(!frames.is_empty(), "{input}: no frame could be read");
-    Ok(frames)
+    Ok((frames, info.is_video.then(|| info.fps.unwrap_or(25.0))))
 }
 
 fn median(values: &mut [f64]) -> f64 {
@@ -242,7 +278,7 @@ fn table(r: &Report) -> String {
          \n\
          detect_ratio   b/a = {dr:.3}   ({less:.1} % less time; thesis: 85.22 %)\n\
          pipeline_ratio c/d = {pr:.3}   (thesis: ≈ 1.5; the depth net alone is {depthr:.2}× the detector)\n\
-         darf_gain      c/e = {dg:.3}\n",
+         darf_gain      c/e = {dg:.3}\n{scheduled}",
         frames = r.frames,
         runs = r.runs,
         cpu = r.cpu,
@@ -261,5 +297,15 @@ fn table(r: &Report) -> String {
         pr = r.pipeline_ratio,
         depthr = r.depth_ratio,
         dg = r.darf_gain,
+        scheduled = match (r.schedule, r.scheduled_ms_per_frame, r.detector_ms_per_frame, r.cost_ratio) {
+            (Some(mode), Some(sched), Some(det), Some(ratio)) => format!(
+                "\nvideo, frames in order under the {mode} schedule (means)\n\
+                 scheduled pipeline       {sched:8.2}\n\
+                 detector alone           {det:8.2}\n\
+                 cost_ratio = {ratio:.3}   (depth {:.2}× the detector per frame)\n",
+                r.scheduled_depth_ratio.unwrap_or(f64::NAN)
+            ),
+            _ => String::new(),
+        },
     )
 }

@@ -11,7 +11,6 @@ use darf_core::camera::Camera;
 use darf_core::eval::{evaluate_kitti, track_frames, EvalOptions};
 use darf_core::kitti::{read_track_labels, Dataset};
 use darf_core::mot::{evaluate_tracking, TrackingEvalOptions};
-use darf_core::track::Tracker;
 use darf_core::Pipeline;
 
 use darf_core::args::ModelArgs;
@@ -42,9 +41,13 @@ struct CommonArgs {
     #[arg(long)]
     json: bool,
 
-    /// Evaluate only the first N frames.
+    /// Evaluate only the first N frames (from --start).
     #[arg(long, value_name = "N")]
     max_frames: Option<usize>,
+
+    /// Skip the frames before this index (kitti-tracking: a part of the sequence).
+    #[arg(long, value_name = "INDEX", default_value_t = 0)]
+    start: u64,
 
     /// No per-frame progress on standard error.
     #[arg(long, short)]
@@ -138,11 +141,16 @@ fn kitti_tracking(args: CommonArgs) -> Result<std::process::ExitCode> {
     config.camera = None;
 
     let video = sequence.video.to_string_lossy().into_owned();
-    let selection = Selection { start: 0, every: 1, max: args.max_frames.map(|n| n as u64) };
+    let selection = Selection { start: args.start, every: 1, max: args.max_frames.map(|n| n as u64) };
     let (info, items) = source::open(&video, selection, Duration::from_secs(10), Arc::new(AtomicBool::new(false)))?;
     let mut pipeline = Pipeline::new(&config).context("loading models")?;
     pipeline.set_camera(Some(camera))?;
-    let mut tracker = Tracker::new(config.tracker.clone());
+    let mut schedule = pipeline.scheduler();
+    // One untimed pass of both networks, so that their first-run set-up is in no timing.
+    if let Some(Ok(Item::Frame { image, .. })) = source::open(&video, Selection { start: 0, every: 1, max: Some(1) }, Duration::from_secs(10), Arc::new(AtomicBool::new(false)))?.1.next() {
+        pipeline.process(&image, 0, &video)?;
+        darf_core::roi::detect_full(pipeline.detector(), &image, config.detector.imgsz, &config.detector.thresholds())?;
+    }
 
     let bar = crate::progress::frames(info.frames.map_or(0, |n| selection.count(n)), args.quiet);
     let frame_ms = 1e3 / info.fps.unwrap_or(10.0);
@@ -165,16 +173,71 @@ fn kitti_tracking(args: CommonArgs) -> Result<std::process::ExitCode> {
             }
         })
         .flatten();
-    let tracked = track_frames(&mut pipeline, &mut tracker, &video, frames, |r| {
+    let run = track_frames(&mut pipeline, &mut schedule, &video, frames, true, |r| {
         bar.inc(1);
         bar.set_message(format!("frame {}", r.frame));
     })?;
+    let tracked = &run.frames;
     bar.finish_and_clear();
     if let Some(e) = broke_off {
         return Err(e.context(format!("{video}: the video broke off after {} frame(s)", tracked.len())));
     }
     ensure!(!tracked.is_empty(), "{video}: no frame could be decoded");
-    let report = evaluate_tracking(&labels, &tracked, &TrackingEvalOptions::default());
+    let accuracy = evaluate_tracking(&labels, tracked, &TrackingEvalOptions::default());
+    let detector_ms = run.detector_ms_per_frame.unwrap_or(f64::NAN);
+    let report = TrackingCostReport {
+        schedule: schedule.mode().as_str(),
+        ms_per_frame: run.ms_per_frame,
+        detector_ms_per_frame: detector_ms,
+        cost_ratio: run.ms_per_frame / detector_ms,
+        depth_ms_per_frame: run.depth_ms_per_frame,
+        depth_ratio: run.depth_ms_per_frame / detector_ms,
+        runs: run.counts,
+        accuracy,
+    };
     print_report(args.json, &report, || report.table())?;
     Ok(std::process::ExitCode::SUCCESS)
+}
+
+/// `eval kitti-tracking`'s report: the tracking accuracy, and what the configured pipeline cost
+/// against the same detector alone on every full frame.
+#[derive(Debug, serde::Serialize)]
+struct TrackingCostReport {
+    schedule: &'static str,
+    /// Mean wall time of the whole pipeline per frame, ms.
+    ms_per_frame: f64,
+    /// Mean wall time of the detector alone on each full frame, timed interleaved, ms.
+    detector_ms_per_frame: f64,
+    /// `ms_per_frame / detector_ms_per_frame`.
+    cost_ratio: f64,
+    /// The depth net's mean cost per frame, ms, and its ratio to the detector's.
+    depth_ms_per_frame: f64,
+    depth_ratio: f64,
+    /// Frames by what ran on them.
+    runs: darf_core::schedule::ScheduleCounts,
+    #[serde(flatten)]
+    accuracy: darf_core::mot::TrackingReport,
+}
+
+impl TrackingCostReport {
+    fn table(&self) -> String {
+        let r = &self.runs;
+        format!(
+            "{}schedule {}: {:.1} ms per frame against {:.1} ms for the detector alone: cost_ratio {:.3} (depth {:.1} ms per frame, {:.2}× the detector)\n\
+             runs over {} frames: depth {}, detector on the full frame {}, on crops {}, none {} ({} picture jumps)\n",
+            self.accuracy.table(),
+            self.schedule,
+            self.ms_per_frame,
+            self.detector_ms_per_frame,
+            self.cost_ratio,
+            self.depth_ms_per_frame,
+            self.depth_ratio,
+            r.frames,
+            r.depth,
+            r.detect_full,
+            r.detect_roi,
+            r.detect_none,
+            r.jumps,
+        )
+    }
 }

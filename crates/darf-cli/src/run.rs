@@ -16,7 +16,8 @@ use std::time::{Duration, Instant};
 use anyhow::{bail, Context, Result};
 use clap::Args;
 use darf_core::sink::{FailedFrame, FrameSink, ImageDirSink, JsonlSink, McapSink};
-use darf_core::track::Tracker;
+use darf_core::output::DetectPass;
+use darf_core::schedule::{ScheduleMode, Scheduler};
 use darf_core::{DepthStage, DetectStage, FrameDepth, FrameOptions, FrameOutput, FrameResult, Pipeline};
 use image::RgbImage;
 use indicatif::ProgressStyle;
@@ -98,12 +99,6 @@ impl Done {
 
 pub fn run(args: RunArgs) -> Result<ExitCode> {
     let mut config = args.models.config()?;
-    if !args.serial && config.runtime.intra_threads == 0 {
-        // The depth and detect stages run at the same time: half the cores each, rather than
-        // two thread pools contending for every core.
-        let cores = thread::available_parallelism().map_or(2, |n| n.get());
-        config.runtime.intra_threads = (cores / 2).max(1);
-    }
     if args.print_config {
         print!("{}", config.to_toml());
         return Ok(ExitCode::SUCCESS);
@@ -129,20 +124,25 @@ pub fn run(args: RunArgs) -> Result<ExitCode> {
 
     // Open the source first, so a bad input is refused before models load.
     let (info, items) = source::open(&input, selection, timeout, stop.clone())?;
+    // Frames of a video are scheduled and tracked; unrelated images each get the whole method.
+    let scheduled = info.is_video.then(|| config.schedule.mode);
+    // Depth and detection on two threads (still images, or depth on every frame) run at the
+    // same time: half the cores each, rather than two thread pools contending for every core.
+    let split = !args.serial && scheduled.is_none_or(|m| m == ScheduleMode::EveryFrame);
+    if split && config.runtime.intra_threads == 0 {
+        let cores = thread::available_parallelism().map_or(2, |n| n.get());
+        config.runtime.intra_threads = (cores / 2).max(1);
+    }
     let pipeline = Pipeline::new(&config).context("loading models")?;
     let mut sinks = open_sinks(&args, &info, config.tracker.ttc_warning_s)?;
-    // Objects are followed across the frames of a video, not across unrelated images.
-    let mut tracker = (config.tracker.enabled && info.is_video).then(|| Tracker::new(config.tracker.clone()));
     let frame_s = 1.0 / info.fps.unwrap_or(1.0);
+    let schedule = scheduled.map(|_| Schedule { scheduler: pipeline.scheduler(), frame_s });
 
     let expected = info.frames.map(|n| selection.count(n));
     let progress = Progress::new(&args, &info, expected);
     let started = Instant::now();
     let mut summary = Summary::default();
-    let mut write = |mut done: Done| -> Result<()> {
-        if let (Some(tracker), Ok((_, output))) = (tracker.as_mut(), done.outcome.as_mut()) {
-            tracker.track_result(&mut output.result, done.index as f64 * frame_s);
-        }
+    let mut write = |done: Done| -> Result<()> {
         summary.add(&done);
         match &done.outcome {
             Ok((image, output)) => {
@@ -168,11 +168,16 @@ pub fn run(args: RunArgs) -> Result<ExitCode> {
     };
 
     let broke_off = if args.serial {
-        run_serial(items, pipeline, &mut write)
+        run_serial(items, pipeline, schedule, &mut write)
     } else {
         // The reader is not Send (FFmpeg contexts): reopen it on its own thread.
         drop(items);
-        run_staged(&input, selection, timeout, stop.clone(), pipeline, &mut write)
+        let reader = Reader { input: &input, selection, timeout, stop: stop.clone() };
+        if split {
+            run_staged(reader, pipeline, schedule, &mut write)
+        } else {
+            run_scheduled(reader, pipeline, schedule, &mut write)
+        }
     };
     let finish_errors: Vec<String> = sinks.iter_mut().filter_map(|s| s.finish().err()).map(|e| e.to_string()).collect();
     progress.finish();
@@ -232,6 +237,26 @@ fn video_sink(path: &std::path::Path, _info: &SourceInfo, _ttc_warning_s: f32) -
     bail!("{}: --out-video needs darf-cli built with the `video` feature", path.display())
 }
 
+/// A video's schedule, and the frame interval for frames without a timestamp.
+struct Schedule {
+    scheduler: Scheduler,
+    frame_s: f64,
+}
+
+impl Schedule {
+    fn time_of(&self, index: u64, timestamp_ms: Option<f64>) -> f64 {
+        timestamp_ms.map_or(index as f64 * self.frame_s, |ms| ms / 1e3)
+    }
+}
+
+/// Where frames are read from, reopened on the reader's own thread.
+struct Reader<'a> {
+    input: &'a str,
+    selection: Selection,
+    timeout: Duration,
+    stop: Arc<AtomicBool>,
+}
+
 /// Stage one for an item: its depth, or the failure it already is.
 fn depth_step(depth: &mut DepthStage, item: Item, decode_ms: f64) -> Stage2 {
     match item {
@@ -243,31 +268,73 @@ fn depth_step(depth: &mut DepthStage, item: Item, decode_ms: f64) -> Stage2 {
     }
 }
 
-/// Stage two: DARF, detection and ranging of a frame with its depth.
-fn detect_step(detect: &mut DetectStage, next: Stage2) -> Done {
+/// Stage two: DARF, detection and ranging of a frame with its depth (tracked, on video).
+fn detect_step(detect: &mut DetectStage, schedule: Option<&mut Schedule>, next: Stage2) -> Done {
     match next {
         Stage2::Ready { index, timestamp_ms, source, image, depth, decode_ms } => {
-            let outcome = detect
-                .run(&image, depth, index, &source, &FrameOptions::default())
-                .map(|mut out| {
-                    out.result.timestamp_ms = timestamp_ms;
-                    (image, out)
-                })
-                .map_err(|e| e.to_string());
-            Done { index, timestamp_ms, source, decode_ms, outcome }
+            let options = FrameOptions::default();
+            let outcome = match schedule {
+                Some(s) => {
+                    let t = s.time_of(index, timestamp_ms);
+                    // Every frame has its depth here: the schedule only counts it.
+                    s.scheduler.wants_depth(t, &image);
+                    detect.run_scheduled(&image, Some(depth), index, t, &source, &options, &mut s.scheduler)
+                }
+                None => detect.run(&image, depth, index, &source, &options),
+            };
+            finish(outcome, index, timestamp_ms, source, image, decode_ms)
         }
         Stage2::Done(done) => done,
     }
 }
 
-fn run_serial(items: source::Items, pipeline: Pipeline, write: &mut dyn FnMut(Done) -> Result<()>) -> Result<()> {
-    let (mut depth, mut detect) = pipeline.into_stages();
+/// One item through both networks under the video's schedule, or as a still image.
+fn infer_step(pipeline: &mut Pipeline, schedule: Option<&mut Schedule>, item: Item, decode_ms: f64) -> Done {
+    match item {
+        Item::Frame { index, timestamp_ms, source, image } => {
+            let options = FrameOptions::default();
+            let outcome = match schedule {
+                Some(s) => {
+                    let t = s.time_of(index, timestamp_ms);
+                    pipeline.process_scheduled(&image, index, t, &source, &options, &mut s.scheduler)
+                }
+                None => pipeline.process_with(&image, index, &source, &options),
+            };
+            finish(outcome, index, timestamp_ms, source, image, decode_ms)
+        }
+        Item::Failed(f) => Done::failed(f, decode_ms),
+    }
+}
+
+fn finish(
+    outcome: darf_core::Result<FrameOutput>,
+    index: u64,
+    timestamp_ms: Option<f64>,
+    source: String,
+    image: RgbImage,
+    decode_ms: f64,
+) -> Done {
+    let outcome = outcome
+        .map(|mut out| {
+            out.result.timestamp_ms = timestamp_ms;
+            (image, out)
+        })
+        .map_err(|e| e.to_string());
+    Done { index, timestamp_ms, source, decode_ms, outcome }
+}
+
+fn run_serial(
+    items: source::Items,
+    mut pipeline: Pipeline,
+    mut schedule: Option<Schedule>,
+    write: &mut dyn FnMut(Done) -> Result<()>,
+) -> Result<()> {
     let mut items = items;
     loop {
         let t = Instant::now();
         let Some(item) = items.next() else { return Ok(()) };
         let decode_ms = t.elapsed().as_secs_f64() * 1e3;
-        write(detect_step(&mut detect, depth_step(&mut depth, item?, decode_ms)))?;
+        write(infer_step(&mut pipeline, schedule.as_mut(), item?, decode_ms))?;
     }
 }
 
@@ -277,22 +344,20 @@ enum Stage2 {
     Done(Done),
 }
 
+/// Reading, depth, detection and outputs on four threads: depth runs on every frame.
 fn run_staged(
-    input: &str,
-    selection: Selection,
-    timeout: Duration,
-    stop: Arc<AtomicBool>,
+    reader: Reader<'_>,
     pipeline: Pipeline,
+    mut schedule: Option<Schedule>,
     write: &mut dyn FnMut(Done) -> Result<()>,
 ) -> Result<()> {
     let (mut depth, mut detect) = pipeline.into_stages();
     let (to_depth, from_reader) = sync_channel::<(Item, f64)>(QUEUE);
     let (to_detect, from_depth) = sync_channel::<Stage2>(QUEUE);
     let (to_output, from_detect) = sync_channel::<Done>(QUEUE);
-    let input = input.to_owned();
 
     thread::scope(|scope| {
-        let reader = scope.spawn(move || read_stage(&input, selection, timeout, stop, to_depth));
+        let reader = scope.spawn(move || read_stage(reader, to_depth));
         scope.spawn(move || {
             for (item, decode_ms) in from_reader {
                 let next = depth_step(&mut depth, item, decode_ms);
@@ -303,28 +368,60 @@ fn run_staged(
         });
         scope.spawn(move || {
             for next in from_depth {
-                let done = detect_step(&mut detect, next);
+                let done = detect_step(&mut detect, schedule.as_mut(), next);
                 if to_output.send(done).is_err() {
                     break;
                 }
             }
         });
-        // Outputs on this thread: sinks need not be Send, and their errors end the run.
-        let mut result = Ok(());
-        for done in from_detect {
-            if let Err(e) = write(done) {
-                result = Err(e);
-                break;
-            }
-        }
-        // Dropping the receiver (on error) stops the stages upstream.
-        let read = reader.join().unwrap_or_else(|_| Err(anyhow::anyhow!("the reader thread panicked")));
-        result.and(read)
+        write_all(from_detect, reader, write)
     })
 }
 
-fn read_stage(input: &str, selection: Selection, timeout: Duration, stop: Arc<AtomicBool>, out: SyncSender<(Item, f64)>) -> Result<()> {
-    let (_, mut items) = source::open(input, selection, timeout, stop)?;
+/// Reading, inference under the schedule (which decides when depth runs) and outputs on
+/// three threads.
+fn run_scheduled(
+    reader: Reader<'_>,
+    mut pipeline: Pipeline,
+    mut schedule: Option<Schedule>,
+    write: &mut dyn FnMut(Done) -> Result<()>,
+) -> Result<()> {
+    let (to_infer, from_reader) = sync_channel::<(Item, f64)>(QUEUE);
+    let (to_output, from_infer) = sync_channel::<Done>(QUEUE);
+    thread::scope(|scope| {
+        let reader = scope.spawn(move || read_stage(reader, to_infer));
+        scope.spawn(move || {
+            for (item, decode_ms) in from_reader {
+                let done = infer_step(&mut pipeline, schedule.as_mut(), item, decode_ms);
+                if to_output.send(done).is_err() {
+                    break;
+                }
+            }
+        });
+        write_all(from_infer, reader, write)
+    })
+}
+
+/// Outputs on the calling thread: sinks need not be Send, and their errors end the run.
+fn write_all(
+    from: std::sync::mpsc::Receiver<Done>,
+    reader: thread::ScopedJoinHandle<'_, Result<()>>,
+    write: &mut dyn FnMut(Done) -> Result<()>,
+) -> Result<()> {
+    let mut result = Ok(());
+    for done in from {
+        if let Err(e) = write(done) {
+            result = Err(e);
+            break;
+        }
+    }
+    // Dropping the receiver (on error) stops the stages upstream.
+    let read = reader.join().unwrap_or_else(|_| Err(anyhow::anyhow!("the reader thread panicked")));
+    result.and(read)
+}
+
+fn read_stage(reader: Reader<'_>, out: SyncSender<(Item, f64)>) -> Result<()> {
+    let (_, mut items) = source::open(reader.input, reader.selection, reader.timeout, reader.stop)?;
     loop {
         let t = Instant::now();
         let Some(item) = items.next() else { return Ok(()) };
@@ -416,6 +513,10 @@ struct Summary {
     darf: Vec<f64>,
     detect: Vec<f64>,
     ranging: Vec<f64>,
+    /// Frames the depth net ran on, and frames by where the detector looked.
+    depth_runs: u64,
+    detect_full: u64,
+    detect_none: u64,
 }
 
 impl Summary {
@@ -425,7 +526,14 @@ impl Summary {
             Ok((_, out)) => {
                 self.frames += 1;
                 let t = &out.result.timings_ms;
-                self.depth.push(t.depth);
+                let ran = out.result.ran;
+                self.depth_runs += u64::from(ran.depth);
+                self.detect_full += u64::from(ran.detect == DetectPass::Full);
+                self.detect_none += u64::from(ran.detect == DetectPass::None);
+                // Medians of the passes that ran: skipped passes cost nothing.
+                if ran.depth {
+                    self.depth.push(t.depth);
+                }
                 self.darf.push(t.darf);
                 self.detect.push(t.detect);
                 self.ranging.push(t.ranging);
@@ -438,11 +546,15 @@ impl Summary {
         let secs = elapsed.as_secs_f64();
         let fps = if secs > 0.0 { self.frames as f64 / secs } else { 0.0 };
         format!(
-            "{} frame(s) processed, {} failed, {:.1} s, {fps:.2} frames/s ({}); median ms: decode {:.1}, depth {:.1}, darf {:.2}, detect {:.1}, ranging {:.2}",
+            "{} frame(s) processed, {} failed, {:.1} s, {fps:.2} frames/s ({}); depth on {}, detector on the full frame {}, on crops {}, none {}; median ms: decode {:.1}, depth {:.1}, darf {:.2}, detect {:.1}, ranging {:.2}",
             self.frames,
             self.failed,
             secs,
             if serial { "serial" } else { "staged" },
+            self.depth_runs,
+            self.detect_full,
+            self.frames - self.detect_full - self.detect_none,
+            self.detect_none,
             median(&mut self.decode),
             median(&mut self.depth),
             median(&mut self.darf),

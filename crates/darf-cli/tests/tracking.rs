@@ -15,7 +15,8 @@ fn sequence() -> std::path::PathBuf {
 
 #[test]
 fn eval_kitti_tracking_on_sequence_0000_meets_the_targets() {
-    let out = darf_sub(&["eval", "kitti-tracking"], &[sequence().to_str().unwrap(), "--json", "-q"]);
+    // The tracker on every frame's depth and detections, as the accuracy figures are given for.
+    let out = darf_sub(&["eval", "kitti-tracking"], &[sequence().to_str().unwrap(), "--json", "-q", "--schedule", "every-frame"]);
     assert!(out.status.success(), "{}", stderr(&out));
     let v: Value = serde_json::from_slice(&out.stdout).unwrap();
     eprintln!("eval kitti-tracking {}:\n{}", sequence().display(), serde_json::to_string_pretty(&v).unwrap());

@@ -80,8 +80,12 @@ fn test_video_gives_38_results_an_mcap_and_an_annotated_mp4() {
         ("/darf/detections", "darf.FrameResult"),
     ];
     assert_eq!(channels.len(), 4, "{channels:?}");
+    // Depth is published on the frames it ran on: the schedule's every 800 ms, and more.
+    let depth_frames = results.iter().filter(|r| r["ran"]["depth"] == true).count();
+    assert!((2..38).contains(&depth_frames), "depth on {depth_frames} frames");
     for (topic, schema) in expected {
-        assert_eq!(channels.get(topic), Some(&(schema.to_owned(), 38)), "{topic}: {channels:?}");
+        let n = if topic == "/darf/depth" { depth_frames as u64 } else { 38 };
+        assert_eq!(channels.get(topic), Some(&(schema.to_owned(), n)), "{topic}: {channels:?}");
     }
     // Message times are the frames' timestamps, and images are JPEG.
     let bytes = std::fs::read(&mcap).unwrap();

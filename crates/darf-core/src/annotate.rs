@@ -50,12 +50,13 @@ pub fn is_warning(det: &RangedDetection, ttc_warning_s: f32) -> bool {
     det.ttc_s.is_some_and(|t| t < ttc_warning_s)
 }
 
-/// Box colour and line thickness of a detection: its class's, or the warning's.
+/// Box colour and line thickness of a detection: its class's, or the warning's; a box predicted
+/// by its track (not detected on this frame) is drawn thinner.
 pub fn style(det: &RangedDetection, ttc_warning_s: f32) -> ([u8; 3], u32) {
-    if is_warning(det, ttc_warning_s) {
-        (WARNING_RGB, 4)
-    } else {
-        (class_rgb(det.class_id), 2)
+    match (is_warning(det, ttc_warning_s), det.predicted) {
+        (true, _) => (WARNING_RGB, 4),
+        (false, false) => (class_rgb(det.class_id), 2),
+        (false, true) => (class_rgb(det.class_id), 1),
     }
 }
 
@@ -103,10 +104,12 @@ fn draw_label(image: &mut RgbImage, x: i32, y: i32, text: &str, background: Rgb<
     }
 }
 
-/// The label of a detection: track id, class, confidence, metres, and TTC when closing.
+/// The label of a detection: track id, class, confidence (`pred` for a box its track
+/// predicted), metres, and TTC when closing.
 pub fn label(det: &RangedDetection) -> String {
     let distance = det.distance_m.map_or_else(|| "?".to_owned(), |d| format!("{d:.1}m"));
-    let mut text = format!("{} {:.2} {}", det.class, det.confidence, distance);
+    let confidence = if det.predicted { "pred".to_owned() } else { format!("{:.2}", det.confidence) };
+    let mut text = format!("{} {confidence} {}", det.class, distance);
     if let Some(id) = det.track_id {
         text = format!("#{id} {text}");
     }
@@ -151,6 +154,8 @@ mod tests {
             closing_speed_mps: ttc_s.map(|t| 12.34 / t),
             ttc_s,
             ttc_source: None,
+            predicted: false,
+            centre_offset_m: 0.0,
         }
     }
 
@@ -159,6 +164,7 @@ mod tests {
         assert_eq!(label(&det(None, None)), "car 0.88 12.3m");
         assert_eq!(label(&det(Some(7), None)), "#7 car 0.88 12.3m");
         assert_eq!(label(&det(Some(7), Some(2.46))), "#7 car 0.88 12.3m TTC 2.5s");
+        assert_eq!(label(&RangedDetection { predicted: true, ..det(Some(7), None) }), "#7 car pred 12.3m");
     }
 
     #[test]
@@ -176,6 +182,7 @@ mod tests {
             height: 60,
             roi: crate::output::RoiSummary { boxes: vec![], fraction: 0.0 },
             detections: vec![det(Some(1), Some(1.0))],
+            ran: Default::default(),
             ranging: crate::ranging::RangingInfo {
                 method: "depth-metric".into(),
                 model: None,

@@ -7,6 +7,7 @@ use clap::Args;
 use crate::camera::CameraConfig;
 use crate::depth::DepthPreset;
 use crate::ranging::RangingMethod;
+use crate::schedule::ScheduleMode;
 use crate::config::Config;
 use crate::error::Result;
 
@@ -62,6 +63,12 @@ pub struct ModelArgs {
     #[arg(long)]
     pub no_track: bool,
 
+    /// What runs on each frame of a video or stream: adaptive (depth and full-frame detection
+    /// on a cadence, crops of near and closing tracks in between), every-frame (depth and DARF
+    /// on every frame), or interval (the full-frame detector on a cadence, no depth).
+    #[arg(long, value_name = "MODE")]
+    pub schedule: Option<ScheduleMode>,
+
     /// ONNX Runtime intra-op threads (0: one per core).
     #[arg(long, value_name = "N")]
     pub threads: Option<usize>,
@@ -95,6 +102,9 @@ impl ModelArgs {
         }
         if let Some(conf) = self.conf {
             config.detector.confidence = conf;
+        }
+        if let Some(mode) = self.schedule {
+            config.schedule.mode = mode;
         }
         if let Some(threads) = self.threads {
             config.runtime.intra_threads = threads;

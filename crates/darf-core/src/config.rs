@@ -25,6 +25,7 @@ use crate::detect::{DetectorFormat, Thresholds};
 use crate::error::{Error, Result};
 use crate::ranging::RangingConfig;
 use crate::runtime::RuntimeConfig;
+use crate::schedule::ScheduleConfig;
 use crate::track::TrackerConfig;
 
 /// Everything the pipeline needs to know.
@@ -43,6 +44,8 @@ pub struct Config {
     pub camera: Option<CameraConfig>,
     /// Tracking across the frames of a video or stream.
     pub tracker: TrackerConfig,
+    /// What runs on which frame of a video or stream.
+    pub schedule: ScheduleConfig,
 }
 
 impl Default for Config {
@@ -56,6 +59,7 @@ impl Default for Config {
             ranging: RangingConfig::default(),
             camera: None,
             tracker: TrackerConfig::default(),
+            schedule: ScheduleConfig::default(),
         }
     }
 }
@@ -67,11 +71,14 @@ pub struct DepthConfig {
     pub preset: DepthPreset,
     /// Model file; empty means the preset's default file name in `models_dir`.
     pub model: Option<PathBuf>,
+    /// `[w, h]` for a model with free input dims (multiples of 16); default: the preset's.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub input_size: Option<[u32; 2]>,
 }
 
 impl Default for DepthConfig {
     fn default() -> Self {
-        DepthConfig { preset: DepthPreset::Rtmonodepth, model: None }
+        DepthConfig { preset: DepthPreset::Rtmonodepth, model: None, input_size: None }
     }
 }
 
@@ -133,7 +140,7 @@ impl Config {
     }
 
     pub fn with_depth(mut self, preset: DepthPreset, model: Option<PathBuf>) -> Self {
-        self.depth = DepthConfig { preset, model };
+        self.depth = DepthConfig { preset, model, input_size: None };
         self
     }
 
@@ -168,6 +175,7 @@ impl Config {
     /// Checks values serde cannot: ranges and sizes.
     pub fn validate(&self) -> Result<()> {
         self.tracker.validate()?;
+        self.schedule.validate(&self.tracker)?;
         let d = &self.detector;
         let err = |m: String| Err(Error::Config(m));
         if !(0.0..=1.0).contains(&d.confidence) {

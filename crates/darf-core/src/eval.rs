@@ -6,12 +6,13 @@
 //! same depth map, so the figures differ only by the method.
 
 use std::collections::BTreeMap;
+use std::time::Instant;
 
 use image::RgbImage;
 use serde::{Deserialize, Serialize};
 
 use crate::camera::Camera;
-use crate::error::Result;
+use crate::error::{Error, Result};
 use crate::geometry::BBox;
 use crate::input::read_image;
 use crate::kitti::{is_evaluated, match_detections, read_labels, Dataset};
@@ -19,7 +20,9 @@ use crate::mot::TrackedFrame;
 use crate::output::FrameResult;
 use crate::pipeline::Pipeline;
 use crate::ranging::{ObjectStatistic, Ranger, RangingConfig, RangingMethod};
-use crate::track::Tracker;
+use crate::pipeline::FrameOptions;
+use crate::roi::detect_full;
+use crate::schedule::{ScheduleCounts, Scheduler};
 
 /// Error statistics of one method over a set of objects; `None` where the set is empty.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -169,6 +172,7 @@ pub fn evaluate_kitti(
         pipeline.set_camera(Some(camera))?;
         let frame = read_image(&dataset.image_path(stem))?;
         let out = pipeline.process_with_maps(&frame, i as u64, stem)?;
+        let depth = out.depth.clone().ok_or_else(|| Error::Config(format!("{stem}: the pipeline gave no depth map")))?;
         if default_method.is_empty() {
             let r = &pipeline.config().ranging;
             default_method = method_name(pipeline.ranger().method(), r.statistic);
@@ -188,7 +192,7 @@ pub fn evaluate_kitti(
         let mut per_method = Vec::new();
         for (name, ranger) in &mut rangers {
             ranger.set_camera(Some(camera))?;
-            let ranged = ranger.range_frame(&out.depth, &boxes);
+            let ranged = ranger.range_frame(&depth, &boxes);
             if name == "fused" && ranged.info.fallback_from.is_some() {
                 fallbacks += 1;
             }
@@ -240,27 +244,65 @@ pub fn evaluate_kitti(
     Ok((report, objects))
 }
 
-/// Runs a sequence's frames, `(index, timestamp_ms, image)` in order, through the pipeline and
-/// one tracker, for [`crate::mot::evaluate_tracking`] (`source` names them in errors): one [`TrackedFrame`] per frame given (its
-/// tracked detections only, at the frame's own timestamp), in the same order. `progress` sees
-/// each frame's tracked result. A frame left out (one that could not be decoded) is simply a
-/// longer step for the tracker and a frame the evaluation does not score.
+/// A sequence run through the pipeline under its schedule, with what it cost.
+#[derive(Debug, Clone)]
+pub struct TrackRun {
+    /// One per frame given, in order.
+    pub frames: Vec<TrackedFrame>,
+    /// Mean wall time of the whole pipeline per frame (every stage, tracking included), ms.
+    pub ms_per_frame: f64,
+    /// Mean wall time of the same detector alone on each full frame, timed right after the
+    /// pipeline on the same frame, ms; `None` when not timed.
+    pub detector_ms_per_frame: Option<f64>,
+    /// The depth pass's mean cost per frame, ms (zero on frames without depth).
+    pub depth_ms_per_frame: f64,
+    /// What ran on how many frames.
+    pub counts: ScheduleCounts,
+}
+
+/// Runs a sequence's frames, `(index, timestamp_ms, image)` in order, through the pipeline under
+/// `schedule` (which tracks them), for [`crate::mot::evaluate_tracking`] (`source` names them in
+/// errors): one [`TrackedFrame`] per frame given (its tracked detections only, at the frame's own
+/// timestamp), in the same order. With `time_detector`, the full-frame detector alone is timed on
+/// every frame too, interleaved, for the cost ratio. `progress` sees each frame's result. A frame
+/// left out (one that could not be decoded) is simply a longer step for the tracker and a frame
+/// the evaluation does not score.
 pub fn track_frames(
     pipeline: &mut Pipeline,
-    tracker: &mut Tracker,
+    schedule: &mut Scheduler,
     source: &str,
     frames: impl IntoIterator<Item = (u64, f64, RgbImage)>,
+    time_detector: bool,
     mut progress: impl FnMut(&FrameResult),
-) -> Result<Vec<TrackedFrame>> {
+) -> Result<TrackRun> {
     let mut out = Vec::new();
+    let (mut pipeline_ms, mut detector_ms, mut depth_ms) = (0.0, 0.0, 0.0);
+    let thresholds = pipeline.config().detector.thresholds();
+    let imgsz = pipeline.config().detector.imgsz;
+    let options = FrameOptions::default();
     for (index, timestamp_ms, image) in frames {
-        let mut result = pipeline.process(&image, index, source)?;
-        result.timestamp_ms = Some(timestamp_ms);
-        tracker.track_result(&mut result, timestamp_ms / 1e3);
-        progress(&result);
-        out.push(TrackedFrame::from_result(&result, timestamp_ms / 1e3));
+        let t = timestamp_ms / 1e3;
+        let start = Instant::now();
+        let mut output = pipeline.process_scheduled(&image, index, t, source, &options, schedule)?;
+        pipeline_ms += start.elapsed().as_secs_f64() * 1e3;
+        depth_ms += output.result.timings_ms.depth;
+        if time_detector {
+            let start = Instant::now();
+            detect_full(pipeline.detector(), &image, imgsz, &thresholds)?;
+            detector_ms += start.elapsed().as_secs_f64() * 1e3;
+        }
+        output.result.timestamp_ms = Some(timestamp_ms);
+        progress(&output.result);
+        out.push(TrackedFrame::from_result(&output.result, t));
     }
-    Ok(out)
+    let n = out.len().max(1) as f64;
+    Ok(TrackRun {
+        frames: out,
+        ms_per_frame: pipeline_ms / n,
+        detector_ms_per_frame: time_detector.then_some(detector_ms / n),
+        depth_ms_per_frame: depth_ms / n,
+        counts: schedule.counts(),
+    })
 }
 
 impl EvalReport {

@@ -44,6 +44,7 @@ pub mod ranging;
 pub mod roadscale;
 pub mod roi;
 pub mod runtime;
+pub mod schedule;
 pub mod sink;
 pub mod track;
 #[cfg(feature = "video")]

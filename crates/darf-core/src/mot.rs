@@ -110,6 +110,8 @@ pub struct TrackingEvalOptions {
     pub min_speed_span_s: f64,
     /// Closing speed is scored on objects up to this far (label Z), metres.
     pub max_speed_range_m: f32,
+    /// `near_recall` counts labelled objects up to this far (label Z), metres.
+    pub near_range_m: f32,
 }
 
 impl Default for TrackingEvalOptions {
@@ -123,6 +125,7 @@ impl Default for TrackingEvalOptions {
             speed_half_window_s: 0.5,
             min_speed_span_s: 0.5,
             max_speed_range_m: 30.0,
+            near_range_m: 30.0,
         }
     }
 }
@@ -160,6 +163,10 @@ pub struct TrackingReport {
     pub ignored_predictions: usize,
     pub precision: Option<f64>,
     pub recall: Option<f64>,
+    /// Scored labelled objects within `near_range_m` (summed over frames)…
+    pub near_gt_objects: usize,
+    /// …and the share of them matched.
+    pub near_recall: Option<f64>,
 }
 
 /// Whether a prediction of detector class `detector` may match a label of KITTI class `kitti`.
@@ -246,6 +253,7 @@ pub fn evaluate_tracking(labels: &[TrackLabel], frames: &[TrackedFrame], options
     };
 
     let (mut tp, mut fp, mut fn_, mut idsw, mut ignored_gt, mut ignored_pred) = (0, 0, 0, 0, 0, 0);
+    let (mut near_gt, mut near_tp) = (0usize, 0usize);
     // Each labelled track's last matched prediction id, and whether it was tracked, frame by frame.
     let mut last: HashMap<i64, u64> = HashMap::new();
     let mut tracked: BTreeMap<i64, Vec<bool>> = BTreeMap::new();
@@ -296,6 +304,9 @@ pub fn evaluate_tracking(labels: &[TrackLabel], frames: &[TrackedFrame], options
         }
 
         for (g, l) in scored.iter().enumerate() {
+            let near = l.z() <= options.near_range_m;
+            near_gt += usize::from(near);
+            near_tp += usize::from(near && pred_of[g].is_some());
             let Some(p) = pred_of[g] else {
                 fn_ += 1;
                 tracked.entry(l.track_id).or_default().push(false);
@@ -395,6 +406,8 @@ pub fn evaluate_tracking(labels: &[TrackLabel], frames: &[TrackedFrame], options
         ignored_predictions: ignored_pred,
         precision: ratio(tp, tp + fp),
         recall: ratio(tp, gt_objects),
+        near_gt_objects: near_gt,
+        near_recall: ratio(near_tp, near_gt),
     }
 }
 
@@ -406,7 +419,7 @@ impl TrackingReport {
         format!(
             "{} frames, {} labelled objects in {} tracks ({} labels and {} predictions ignored)\n\
              MOTA {}  IDF1 {}  ID switches {}  fragmentations {}\n\
-             TP {}  FP {}  FN {}  precision {}  recall {}\n\
+             TP {}  FP {}  FN {}  precision {}  recall {}  near recall {} of {} objects within range\n\
              distance median abs rel over {} matched objects: raw {}, smoothed {}\n\
              closing speed median abs error over {} matched objects: {}\n",
             self.frames,
@@ -423,6 +436,8 @@ impl TrackingReport {
             self.false_negatives,
             pct(self.precision),
             pct(self.recall),
+            pct(self.near_recall),
+            self.near_gt_objects,
             self.n_distance_samples,
             pct(self.distance_abs_rel_median_raw),
             pct(self.distance_abs_rel_median_smoothed),

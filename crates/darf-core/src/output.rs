@@ -22,7 +22,37 @@ pub struct FrameResult {
     pub detections: Vec<RangedDetection>,
     /// How distances were computed.
     pub ranging: RangingInfo,
+    /// What ran on this frame: on video, the scheduler skips the depth net and the detector
+    /// where tracks carry the objects.
+    #[serde(default)]
+    pub ran: Ran,
     pub timings_ms: Timings,
+}
+
+/// The passes a frame got.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Ran {
+    /// The depth network ran on this frame; otherwise distances come from the tracks.
+    pub depth: bool,
+    pub detect: DetectPass,
+}
+
+impl Default for Ran {
+    fn default() -> Self {
+        Ran { depth: true, detect: DetectPass::Roi }
+    }
+}
+
+/// Where the detector looked.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum DetectPass {
+    /// The whole frame.
+    Full,
+    /// Crops: DARF's near region, or the boxes of near and closing tracks.
+    Roi,
+    /// Nowhere: every object is predicted by its track.
+    None,
 }
 
 /// The DARF region: boxes in frame pixels and the fraction of the frame covered.
@@ -61,6 +91,14 @@ pub struct RangedDetection {
     /// What `ttc_s` came from: `range`, `scale` or `fused`.
     #[serde(default)]
     pub ttc_source: Option<TtcSource>,
+    /// Not detected on this frame: the track's predicted box, distance and speed, because the
+    /// detector did not look there (a far, slow object between keyframes).
+    #[serde(default)]
+    pub predicted: bool,
+    /// The part of `distance_raw_m` that steps from the visible surface to the object's centre,
+    /// m, for the tracker (not serialised).
+    #[serde(skip)]
+    pub centre_offset_m: f32,
 }
 
 /// Milliseconds per stage.

@@ -3,6 +3,7 @@
 //! [`Pipeline`] runs both halves in turn. For throughput they split into a [`DepthStage`] and a
 //! [`DetectStage`] that can run on separate threads, one frame apart.
 
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use image::RgbImage;
@@ -13,9 +14,10 @@ use crate::darf::{DarfFilter, Roi};
 use crate::depth::{DepthEstimator, DepthMap};
 use crate::detect::{self, Detector};
 use crate::error::{Error, Result};
-use crate::output::{FrameResult, RangedDetection, RoiSummary, Timings};
+use crate::output::{DetectPass, FrameResult, Ran, RangedDetection, RoiSummary, Timings};
 use crate::ranging::Ranger;
-use crate::roi::{detect_full, detect_in_roi};
+use crate::roi::{detect_full, detect_in_crops, detect_in_roi, CropPricing};
+use crate::schedule::{DetectPlan, Scheduler};
 
 /// Per-frame overrides of the configuration, for callers (like a server) that let each
 /// request choose.
@@ -30,7 +32,10 @@ pub struct FrameOptions {
 /// A frame's result with the maps it was computed from, for drawing and inspection.
 pub struct FrameOutput {
     pub result: FrameResult,
-    pub depth: DepthMap,
+    /// The frame's depth, or on video the latest one (`result.ran.depth` says which); `None`
+    /// before any depth pass.
+    pub depth: Option<Arc<DepthMap>>,
+    /// Where the detector looked.
     pub roi: Roi,
 }
 
@@ -100,6 +105,40 @@ impl DetectStage {
         source: &str,
         options: &FrameOptions,
     ) -> Result<FrameOutput> {
+        Ok(self.run_frame(frame, Some(depth), index, source, options, None)?.0)
+    }
+
+    /// Finishes one frame of a stream under its schedule: `depth` is the frame's own when
+    /// [`Scheduler::wants_depth`] asked for it, else `None`; `t` is the frame's time, seconds.
+    pub fn run_scheduled(
+        &mut self,
+        frame: &RgbImage,
+        depth: Option<FrameDepth>,
+        index: u64,
+        t: f64,
+        source: &str,
+        options: &FrameOptions,
+        schedule: &mut Scheduler,
+    ) -> Result<FrameOutput> {
+        let (mut out, ran) = self.run_frame(frame, depth, index, source, options, Some((t, &mut *schedule)))?;
+        let start = Instant::now();
+        let names = self.detector.class_names().to_vec();
+        schedule.finish(&mut out.result, t, &out.roi, ran, &names);
+        let track_ms = start.elapsed().as_secs_f64() * 1e3;
+        out.result.timings_ms.ranging += track_ms;
+        out.result.timings_ms.total += track_ms;
+        Ok(out)
+    }
+
+    fn run_frame(
+        &mut self,
+        frame: &RgbImage,
+        depth: Option<FrameDepth>,
+        index: u64,
+        source: &str,
+        options: &FrameOptions,
+        schedule: Option<(f64, &mut Scheduler)>,
+    ) -> Result<(FrameOutput, Ran)> {
         let use_darf = options.darf.unwrap_or(self.config.darf.enabled);
         let mut thresholds = self.config.detector.thresholds();
         if let Some(c) = options.confidence {
@@ -108,58 +147,105 @@ impl DetectStage {
             }
             thresholds.confidence = c;
         }
-        let FrameDepth { depth, elapsed: t_depth } = depth;
-        if (depth.width, depth.height) != frame.dimensions() {
+        if frame.width() == 0 || frame.height() == 0 {
             return Err(Error::Image {
                 source_name: source.to_owned(),
-                detail: format!("depth map {}×{} does not match the frame {}×{}", depth.width, depth.height, frame.width(), frame.height()),
+                detail: format!("frame is {}×{}, nothing to process", frame.width(), frame.height()),
             });
         }
+        let t_depth = depth.as_ref().map_or(Duration::ZERO, |d| d.elapsed);
+        let fresh = match depth {
+            Some(FrameDepth { depth, .. }) => {
+                if (depth.width, depth.height) != frame.dimensions() {
+                    return Err(Error::Image {
+                        source_name: source.to_owned(),
+                        detail: format!("depth map {}×{} does not match the frame {}×{}", depth.width, depth.height, frame.width(), frame.height()),
+                    });
+                }
+                Some(Arc::new(depth))
+            }
+            None => None,
+        };
         let start = Instant::now();
-        let roi = if use_darf { self.filter.apply(&depth) } else { Roi::full(frame.width(), frame.height()) };
+        let darf_roi = match &fresh {
+            Some(d) if use_darf => Some(self.filter.apply(d)),
+            Some(_) => Some(Roi::full(frame.width(), frame.height())),
+            None => None,
+        };
+        let imgsz = self.config.detector.imgsz;
+        let (plan, latest) = match schedule {
+            Some((t, schedule)) => {
+                if let (Some(d), Some(roi)) = (&fresh, &darf_roi) {
+                    schedule.set_depth(d.clone(), roi);
+                }
+                let pricing = CropPricing::new(self.detector.input_shape(), frame.width(), frame.height(), imgsz);
+                let plan = schedule.plan_detect(t, frame.dimensions(), &pricing);
+                (plan, schedule.depth().cloned())
+            }
+            None => (DetectPlan::Darf, fresh.clone()),
+        };
         let t_darf = start.elapsed();
 
-        let imgsz = self.config.detector.imgsz;
-        let (detections, _) = if use_darf {
-            detect_in_roi(self.detector.as_mut(), frame, &roi, imgsz, &thresholds)?
-        } else {
-            detect_full(self.detector.as_mut(), frame, imgsz, &thresholds)?
+        let (w, h) = frame.dimensions();
+        let (detections, searched) = match plan {
+            DetectPlan::Darf if use_darf => {
+                let roi = darf_roi.unwrap_or_else(|| Roi::full(w, h));
+                (detect_in_roi(self.detector.as_mut(), frame, &roi, imgsz, &thresholds)?.0, roi)
+            }
+            DetectPlan::Darf | DetectPlan::Full => {
+                (detect_full(self.detector.as_mut(), frame, imgsz, &thresholds)?.0, Roi::full(w, h))
+            }
+            DetectPlan::Crops(crops) => {
+                let dets = detect_in_crops(self.detector.as_mut(), frame, &crops, imgsz, &thresholds)?.0;
+                (dets, Roi::from_boxes(crops.iter().map(|c| c.bbox).collect(), w, h))
+            }
+            DetectPlan::None => (Vec::new(), Roi::from_boxes(Vec::new(), w, h)),
         };
+        let detect_pass = plan_pass(&searched, w, h);
         let t_detect = start.elapsed();
 
         let objects: Vec<(&str, crate::geometry::BBox)> = detections.iter().map(|d| (d.class.as_str(), d.bbox)).collect();
-        let ranging = self.ranger.range_frame(&depth, &objects);
+        // Without this frame's depth, distances come from the tracks (the scheduler's finish).
+        let (ranges, info) = match &fresh {
+            Some(d) => {
+                let ranging = self.ranger.range_frame(d, &objects);
+                (ranging.ranges.into_iter().map(|r| (r.relative_depth, r.distance_m, r.centre_offset_m)).collect(), ranging.info)
+            }
+            None => (vec![(f32::NAN, None, 0.0); detections.len()], self.ranger.info()),
+        };
         let detections = detections
             .into_iter()
-            .zip(ranging.ranges)
-            .map(|(d, range)| {
-                RangedDetection {
-                    class_id: d.class_id,
-                    class: d.class,
-                    confidence: d.confidence,
-                    bbox: d.bbox,
-                    relative_depth: range.relative_depth,
-                    distance_m: range.distance_m,
-                    distance_raw_m: range.distance_m,
-                    track_id: None,
-                    closing_speed_mps: None,
-                    ttc_s: None,
-                    ttc_source: None,
-                }
+            .zip(ranges)
+            .map(|(d, (relative_depth, distance_m, centre_offset_m))| RangedDetection {
+                class_id: d.class_id,
+                class: d.class,
+                confidence: d.confidence,
+                bbox: d.bbox,
+                relative_depth,
+                distance_m,
+                distance_raw_m: distance_m,
+                track_id: None,
+                closing_speed_mps: None,
+                ttc_s: None,
+                ttc_source: None,
+                predicted: false,
+                centre_offset_m,
             })
             .collect();
         let t_all = start.elapsed();
 
         let ms = |d: Duration| d.as_secs_f64() * 1e3;
+        let ran = Ran { depth: fresh.is_some(), detect: detect_pass };
         let result = FrameResult {
             frame: index,
             source: source.to_owned(),
             timestamp_ms: None,
-            width: frame.width(),
-            height: frame.height(),
-            roi: RoiSummary { boxes: roi.boxes.clone(), fraction: roi.fraction },
+            width: w,
+            height: h,
+            roi: RoiSummary { boxes: searched.boxes.clone(), fraction: searched.fraction },
             detections,
-            ranging: ranging.info,
+            ranging: info,
+            ran,
             timings_ms: Timings {
                 depth: ms(t_depth),
                 darf: ms(t_darf),
@@ -168,7 +254,17 @@ impl DetectStage {
                 total: ms(t_depth + t_all),
             },
         };
-        Ok(FrameOutput { result, depth, roi })
+        Ok((FrameOutput { result, depth: latest, roi: searched }, ran))
+    }
+}
+
+/// What a searched region amounts to: the whole frame, part of it, or nothing.
+fn plan_pass(searched: &Roi, w: u32, h: u32) -> DetectPass {
+    let whole = searched.boxes.iter().any(|b| b.x1 <= 0.0 && b.y1 <= 0.0 && b.x2 >= w as f32 && b.y2 >= h as f32);
+    match () {
+        _ if whole => DetectPass::Full,
+        _ if searched.boxes.is_empty() => DetectPass::None,
+        _ => DetectPass::Roi,
     }
 }
 
@@ -182,8 +278,8 @@ impl Pipeline {
     /// Loads the depth net and the detector named in `config`.
     pub fn new(config: &Config) -> Result<Self> {
         config.validate()?;
-        let depth = config.depth.preset.load(&config.depth_model_path(), &config.runtime)?;
-        let detector = detect::load(&config.detector_model_path(), config.detector.format, &config.runtime)?;
+        let depth = config.depth.preset.load_sized(&config.depth_model_path(), &config.runtime.for_depth(), config.depth.input_size)?;
+        let detector = detect::load(&config.detector_model_path(), config.detector.format, &config.runtime.for_detector())?;
         Pipeline::from_parts(config, depth, detector)
     }
 
@@ -237,6 +333,26 @@ impl Pipeline {
     /// Processes one frame and keeps its depth map and ROI.
     pub fn process_with_maps(&mut self, frame: &RgbImage, index: u64, source: &str) -> Result<FrameOutput> {
         self.process_with(frame, index, source, &FrameOptions::default())
+    }
+
+    /// Processes one frame of a stream at `t` seconds under its schedule, which tracks it.
+    pub fn process_scheduled(
+        &mut self,
+        frame: &RgbImage,
+        index: u64,
+        t: f64,
+        source: &str,
+        options: &FrameOptions,
+        schedule: &mut Scheduler,
+    ) -> Result<FrameOutput> {
+        let depth = if schedule.wants_depth(t, frame) { Some(self.depth.run(frame, source)?) } else { None };
+        self.detect.run_scheduled(frame, depth, index, t, source, options, schedule)
+    }
+
+    /// A schedule for a new stream, from this pipeline's configuration.
+    pub fn scheduler(&self) -> Scheduler {
+        let config = self.config();
+        Scheduler::new(&config.schedule, &config.tracker)
     }
 
     /// Processes one frame with per-frame overrides, keeping its depth map and ROI.

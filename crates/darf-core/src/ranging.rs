@@ -241,6 +241,9 @@ pub struct Range {
     pub relative_depth: f32,
     /// Metres, when they could be computed.
     pub distance_m: Option<f32>,
+    /// The part of `distance_m` that steps from the visible surface to the object's centre
+    /// (`to_centre`), m.
+    pub centre_offset_m: f32,
 }
 
 /// The ranging of one frame's objects.
@@ -351,8 +354,13 @@ impl Ranger {
                 let mut values = box_values(&depth.data, depth.width, depth.height, &bbox);
                 values.iter_mut().for_each(|v| *v = scale.apply(*v));
                 let relative = blend(values);
-                let distance_m = self.distance(method, depth, relative, class, &bbox, fit.as_ref());
-                Range { relative_depth: relative.unwrap_or(f32::NAN), distance_m: distance_m.filter(|d| d.is_finite() && *d > 0.0) }
+                let (distance_m, centre_offset_m) =
+                    self.distance(method, depth, relative, class, &bbox, fit.as_ref()).map_or((None, 0.0), |(d, o)| (Some(d), o));
+                Range {
+                    relative_depth: relative.unwrap_or(f32::NAN),
+                    distance_m: distance_m.filter(|d| d.is_finite() && *d > 0.0),
+                    centre_offset_m,
+                }
             })
             .collect();
         let (model, statistic) = match method {
@@ -382,14 +390,14 @@ impl Ranger {
         class: &str,
         bbox: &BBox,
         fit: Option<&RoadFit>,
-    ) -> Option<f32> {
+    ) -> Option<(f32, f32)> {
         let surface = match method {
             RangingMethod::Thesis | RangingMethod::Auto => {
-                return relative.map(|x| self.model.eval(&self.coefficients, x as f64) as f32)
+                return relative.map(|x| (self.model.eval(&self.coefficients, x as f64) as f32, 0.0))
             }
             RangingMethod::Calibrated => {
                 let c = self.calibration.as_ref()?;
-                return relative.map(|x| c.model.eval(&c.coefficients, x as f64) as f32);
+                return relative.map(|x| (c.model.eval(&c.coefficients, x as f64) as f32, 0.0));
             }
             RangingMethod::DepthMetric => object_statistic(depth, bbox, self.statistic, Some)?,
             RangingMethod::Fused => {
@@ -409,10 +417,11 @@ impl Ranger {
         // a car alongside), so where its centre lies cannot be told: the visible surface stands.
         let cut = bbox.x1 <= 1.0 || bbox.x2 >= depth.width as f32 - 1.0;
         if !self.to_centre || cut {
-            return Some(surface);
+            return Some((surface, 0.0));
         }
         let fx = self.camera.as_ref().map(|c| c.fx);
-        Some(surface + centre_offset_m(class, bbox.width() as f64, surface as f64, fx) as f32)
+        let offset = centre_offset_m(class, bbox.width() as f64, surface as f64, fx) as f32;
+        Some((surface + offset, offset))
     }
 
     /// Ranges one box with the configured method (no road-plane fit: `fused` is per frame, use
@@ -420,8 +429,8 @@ impl Ranger {
     pub fn range(&self, depth: &DepthMap, nearness: &[f32], bbox: &BBox) -> Range {
         let relative = relative_depth(nearness, depth.width, depth.height, bbox);
         let method = if self.method == RangingMethod::Fused { self.fallback() } else { self.method };
-        let distance_m = self.distance(method, depth, relative, "", bbox, None).filter(|d| d.is_finite() && *d > 0.0);
-        Range { relative_depth: relative.unwrap_or(f32::NAN), distance_m }
+        let (distance_m, centre_offset_m) = self.distance(method, depth, relative, "", bbox, None).map_or((None, 0.0), |(d, o)| (Some(d), o));
+        Range { relative_depth: relative.unwrap_or(f32::NAN), distance_m: distance_m.filter(|d| d.is_finite() && *d > 0.0), centre_offset_m }
     }
 }
 

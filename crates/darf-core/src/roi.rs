@@ -8,7 +8,8 @@
 use image::{imageops, RgbImage};
 
 use crate::darf::Roi;
-use crate::detect::{nms, Detection, Detector, Thresholds};
+use crate::detect::{nms, Detection, Detector, InputShape, Thresholds};
+use crate::geometry::BBox;
 use crate::error::Result;
 
 /// What one detection pass cost, in network input pixels.
@@ -23,6 +24,112 @@ pub struct DetectCost {
 /// inputs), of which the frame's resize is about 1 ms; a crop's resize is smaller, so about
 /// 0.5 ms, 4000 pixels, remains.
 const RUN_COST_INPUT_PX: u64 = 4_000;
+
+/// What detector runs cost, in network input pixels plus a run's fixed cost, at the pixel
+/// scale the full frame runs at.
+#[derive(Debug, Clone, Copy)]
+pub struct CropPricing {
+    shape: InputShape,
+    scale: f32,
+    width: u32,
+    height: u32,
+}
+
+impl CropPricing {
+    pub fn new(shape: InputShape, width: u32, height: u32, imgsz: u32) -> Self {
+        CropPricing { shape, scale: shape.frame_scale(width, height, imgsz), width, height }
+    }
+
+    /// A run on frame box `b`.
+    pub fn crop(&self, b: &BBox) -> u64 {
+        self.crop_at(b, 1.0)
+    }
+
+    /// A run on frame box `b` at `scale` times the full frame's pixel scale.
+    pub fn crop_at(&self, b: &BBox, scale: f32) -> u64 {
+        let (x0, y0, x1, y1) = b.pixel_range(self.width, self.height);
+        let (w, h) = self.shape.size_for(x1 - x0, y1 - y0, self.scale * scale.clamp(0.05, 1.0));
+        w as u64 * h as u64 + RUN_COST_INPUT_PX
+    }
+
+    /// Network pixels per frame pixel on the full frame.
+    pub fn frame_scale(&self) -> f32 {
+        self.scale
+    }
+
+    /// A run on the whole frame.
+    pub fn full(&self) -> u64 {
+        let (w, h) = self.shape.size_for(self.width, self.height, self.scale);
+        w as u64 * h as u64 + RUN_COST_INPUT_PX
+    }
+}
+
+/// A box of the frame to run the detector on, at `scale` times the full frame's pixel scale
+/// (below 1 for crops of large, near objects, which the detector sees well at fewer pixels).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Crop {
+    pub bbox: BBox,
+    pub scale: f32,
+}
+
+/// Detection on crops, each at its own scale; boxes merged by NMS and kept where their centre
+/// lies in one of the crops.
+pub fn detect_in_crops(
+    detector: &mut dyn Detector,
+    frame: &RgbImage,
+    crops: &[Crop],
+    imgsz: u32,
+    thresholds: &Thresholds,
+) -> Result<(Vec<Detection>, DetectCost)> {
+    let scale = detector.input_shape().frame_scale(frame.width(), frame.height(), imgsz);
+    let (all, cost) = run_crops(detector, frame, crops, scale, thresholds)?;
+    let mut merged = nms(all, thresholds.iou);
+    merged.retain(|d| {
+        let (cx, cy) = d.bbox.centre();
+        crops.iter().any(|c| cx >= c.bbox.x1 && cx < c.bbox.x2 && cy >= c.bbox.y1 && cy < c.bbox.y2)
+    });
+    merged.truncate(thresholds.max_detections);
+    Ok((merged, cost))
+}
+
+/// Runs the detector on each crop at `frame_scale × crop.scale`; boxes in frame pixels.
+fn run_crops(
+    detector: &mut dyn Detector,
+    frame: &RgbImage,
+    crops: &[Crop],
+    frame_scale: f32,
+    thresholds: &Thresholds,
+) -> Result<(Vec<Detection>, DetectCost)> {
+    let shape = detector.input_shape();
+    let mut all = Vec::new();
+    let mut cost = DetectCost::default();
+    for c in crops {
+        let (x0, y0, x1, y1) = c.bbox.pixel_range(frame.width(), frame.height());
+        let (cw, ch) = (x1 - x0, y1 - y0);
+        if cw < 2 || ch < 2 {
+            continue;
+        }
+        let whole = (x0, y0, cw, ch) == (0, 0, frame.width(), frame.height());
+        let crop_owned;
+        let crop = if whole {
+            frame
+        } else {
+            crop_owned = imageops::crop_imm(frame, x0, y0, cw, ch).to_image();
+            &crop_owned
+        };
+        let input = shape.size_for(cw, ch, frame_scale * c.scale.clamp(0.05, 1.0));
+        cost.runs += 1;
+        cost.input_pixels += input.0 as u64 * input.1 as u64;
+        for mut det in detector.detect(crop, input, thresholds)? {
+            det.bbox.x1 += x0 as f32;
+            det.bbox.x2 += x0 as f32;
+            det.bbox.y1 += y0 as f32;
+            det.bbox.y2 += y0 as f32;
+            all.push(det);
+        }
+    }
+    Ok((all, cost))
+}
 
 /// The full-frame baseline: the whole frame, rectangular letterbox with the long side at `imgsz`.
 pub fn detect_full(
@@ -50,49 +157,15 @@ pub fn detect_in_roi(
     let scale = shape.frame_scale(frame.width(), frame.height(), imgsz);
     // Crops round up to the stride and each run has its fixed cost: where they would cost as
     // much as the whole frame, one full-frame run does it, filtered by the mask all the same.
-    let full = shape.size_for(frame.width(), frame.height(), scale);
-    let full_px = full.0 as u64 * full.1 as u64;
-    let crops_px: u64 = roi
-        .boxes
-        .iter()
-        .map(|b| {
-            let (x0, y0, x1, y1) = b.pixel_range(frame.width(), frame.height());
-            let (w, h) = shape.size_for(x1 - x0, y1 - y0, scale);
-            w as u64 * h as u64 + RUN_COST_INPUT_PX
-        })
-        .sum();
-    let boxes = if crops_px >= full_px + RUN_COST_INPUT_PX {
-        vec![crate::geometry::BBox::new(0.0, 0.0, frame.width() as f32, frame.height() as f32)]
+    let pricing = CropPricing::new(shape, frame.width(), frame.height(), imgsz);
+    let crops_px: u64 = roi.boxes.iter().map(|b| pricing.crop(b)).sum();
+    let boxes = if crops_px >= pricing.full() {
+        vec![BBox::new(0.0, 0.0, frame.width() as f32, frame.height() as f32)]
     } else {
         roi.boxes.clone()
     };
-    let mut all = Vec::new();
-    let mut cost = DetectCost::default();
-    for b in &boxes {
-        let (x0, y0, x1, y1) = b.pixel_range(frame.width(), frame.height());
-        let (cw, ch) = (x1 - x0, y1 - y0);
-        if cw < 2 || ch < 2 {
-            continue;
-        }
-        let whole = (x0, y0, cw, ch) == (0, 0, frame.width(), frame.height());
-        let crop_owned;
-        let crop = if whole {
-            frame
-        } else {
-            crop_owned = imageops::crop_imm(frame, x0, y0, cw, ch).to_image();
-            &crop_owned
-        };
-        let input = shape.size_for(cw, ch, scale);
-        cost.runs += 1;
-        cost.input_pixels += input.0 as u64 * input.1 as u64;
-        for mut det in detector.detect(crop, input, thresholds)? {
-            det.bbox.x1 += x0 as f32;
-            det.bbox.x2 += x0 as f32;
-            det.bbox.y1 += y0 as f32;
-            det.bbox.y2 += y0 as f32;
-            all.push(det);
-        }
-    }
+    let crops: Vec<Crop> = boxes.into_iter().map(|bbox| Crop { bbox, scale: 1.0 }).collect();
+    let (all, cost) = run_crops(detector, frame, &crops, scale, thresholds)?;
     let mut merged = nms(all, thresholds.iou);
     merged.retain(|d| {
         let (cx, cy) = d.bbox.centre();

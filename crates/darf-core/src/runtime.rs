@@ -26,6 +26,10 @@ const LOCAL_LIB_DIR: &str = ".darf/onnxruntime";
 pub struct RuntimeConfig {
     /// Threads ONNX Runtime uses inside one operator; 0 lets it pick (one per core).
     pub intra_threads: usize,
+    /// The depth net's own thread count; 0 takes `intra_threads`.
+    pub depth_threads: usize,
+    /// The detector's own thread count; 0 takes `intra_threads`.
+    pub detector_threads: usize,
     /// Graph optimisation before the first run.
     pub optimization: Optimization,
     /// Plan each input shape's memory once and reuse the plan on later runs.
@@ -38,7 +42,31 @@ pub struct RuntimeConfig {
 
 impl Default for RuntimeConfig {
     fn default() -> Self {
-        RuntimeConfig { intra_threads: 0, optimization: Optimization::All, memory_pattern: true, spinning: false }
+        RuntimeConfig {
+            intra_threads: 0,
+            depth_threads: 0,
+            detector_threads: 0,
+            optimization: Optimization::All,
+            memory_pattern: true,
+            spinning: false,
+        }
+    }
+}
+
+impl RuntimeConfig {
+    /// The settings of the depth net's session: its own thread count where set.
+    pub fn for_depth(&self) -> RuntimeConfig {
+        self.with_threads(self.depth_threads)
+    }
+
+    /// The settings of the detector's session: its own thread count where set.
+    pub fn for_detector(&self) -> RuntimeConfig {
+        self.with_threads(self.detector_threads)
+    }
+
+    fn with_threads(&self, threads: usize) -> RuntimeConfig {
+        let intra_threads = if threads > 0 { threads } else { self.intra_threads };
+        RuntimeConfig { intra_threads, ..self.clone() }
     }
 }
 

@@ -108,6 +108,7 @@ async fn detect(
         source_name: "http".into(),
         options,
         reply,
+        schedule: None,
         queued: Queued::new(&app.metrics.queue_depth),
         enqueued_at: Instant::now(),
     };

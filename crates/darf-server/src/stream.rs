@@ -6,12 +6,13 @@
 //! real-time mode drops the oldest waiting frame (reported in a `dropped` message) and lossless
 //! mode stops reading, so TCP pushes back on the client.
 //!
-//! Each stream has its own [`Tracker`] (unless tracking is off), fed the results in the order
-//! they go back, at the client's `timestamp_ms` or else the time the frame arrived: a dropped
-//! frame just makes the next prediction step longer, and a failed one leaves the tracker alone.
+//! Each stream has its own [`Scheduler`]: what runs on each frame (depth and full-frame
+//! detection on a cadence, crops of near and closing tracks in between, `[schedule]`) and the
+//! stream's tracker (unless tracking is off), stepped at the client's `timestamp_ms` or else the
+//! time the frame arrived: a dropped frame just makes the next prediction step longer.
 
 use std::collections::VecDeque;
-use std::sync::Arc;
+use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
 use axum::body::Bytes;
@@ -21,7 +22,7 @@ use axum::extract::ws::{CloseFrame, Message, Utf8Bytes, WebSocket, WebSocketUpgr
 use axum::extract::{Query, State};
 use axum::http::StatusCode;
 use axum::response::{IntoResponse, Response};
-use darf_core::track::Tracker;
+use darf_core::schedule::Scheduler;
 use darf_core::{FrameOptions, FrameResult};
 use futures_util::{SinkExt, StreamExt};
 use serde::{Deserialize, Serialize};
@@ -31,7 +32,7 @@ use tokio::sync::oneshot;
 use crate::error::{ApiError, FrameError};
 use crate::http::{parse_query, FrameQuery};
 use crate::metrics::Queued;
-use crate::workers::{Job, SourceHandle, SubmitError};
+use crate::workers::{Job, SourceHandle, StreamSchedule, SubmitError};
 use crate::App;
 
 /// What a stream does when the client sends faster than the workers.
@@ -116,7 +117,6 @@ struct Pending {
 struct InFlight {
     id: Value,
     timestamp_ms: Option<Number>,
-    received_s: f64,
     result: oneshot::Receiver<Result<FrameResult, FrameError>>,
 }
 
@@ -143,12 +143,12 @@ async fn run(app: Arc<App>, socket: WebSocket, mode: Mode, options: FrameOptions
     let mut reading = true;
     let mut going_away = false;
     let started = Instant::now();
-    let mut tracker = app.config.tracker.enabled.then(|| Tracker::new(app.config.tracker.clone()));
+    let schedule: StreamSchedule = Arc::new(Mutex::new(Scheduler::new(&app.config.schedule, &app.config.tracker)));
 
     let end = loop {
         if in_flight.is_none() {
             if let Some(frame) = pending.pop_front() {
-                match submit(&app, &source, &name, frame, options) {
+                match submit(&app, &source, &name, frame, options, &schedule) {
                     Ok(f) => in_flight = Some(f),
                     Err((id, ts)) => {
                         // Closed: shutdown drained the workers; say so and stop.
@@ -186,9 +186,6 @@ async fn run(app: Arc<App>, socket: WebSocket, mode: Mode, options: FrameOptions
                     // The output carries the time the tracker used, when the client gave it.
                     if let Some(ms) = done.timestamp_ms.as_ref().and_then(Number::as_f64) {
                         result.timestamp_ms = Some(ms);
-                    }
-                    if let Some(tracker) = tracker.as_mut() {
-                        tracker.track_result(result, done.received_s);
                     }
                 }
                 if !dropped.is_empty() {
@@ -283,13 +280,25 @@ fn submit(
     name: &str,
     frame: Pending,
     options: FrameOptions,
+    schedule: &StreamSchedule,
 ) -> Result<InFlight, (Value, Option<Number>)> {
     let Pending { id, timestamp_ms, seq, received_s, bytes, queued } = frame;
     let (reply, result) = oneshot::channel();
-    let job = Job { bytes, index: seq, source_name: name.to_owned(), options, reply, queued, enqueued_at: Instant::now() };
+    // The stream's clock: the client's timestamps, else the arrival times.
+    let t = timestamp_ms.as_ref().and_then(Number::as_f64).map_or(received_s, |ms| ms / 1e3);
+    let job = Job {
+        bytes,
+        index: seq,
+        source_name: name.to_owned(),
+        options,
+        reply,
+        schedule: Some((schedule.clone(), t)),
+        queued,
+        enqueued_at: Instant::now(),
+    };
     // One frame per stream at a time keeps results in order and leaves room for per-stream state.
     match app.scheduler.submit(source.id, job, 1) {
-        Ok(()) => Ok(InFlight { id, timestamp_ms, received_s, result }),
+        Ok(()) => Ok(InFlight { id, timestamp_ms, result }),
         Err((SubmitError::Closed | SubmitError::Full, _)) => Err((id, timestamp_ms)),
     }
 }

@@ -1,5 +1,7 @@
 //! Inference off the async runtime: dedicated threads, each owning a [`Pipeline`], take frames
-//! from a round-robin [`Scheduler`] so every stream and the HTTP endpoint get their turn.
+//! from a round-robin [`Scheduler`] so every stream and the HTTP endpoint get their turn. A
+//! stream's frame comes with the stream's own schedule ([`StreamSchedule`]): what runs on it,
+//! and its tracker.
 
 use std::collections::{HashMap, VecDeque};
 use std::io::Cursor;
@@ -17,6 +19,10 @@ use tokio::sync::oneshot;
 use crate::error::{FrameError, ServerError};
 use crate::metrics::{Metrics, Queued};
 
+/// A stream's schedule, shared with the worker that has its frame: a stream has one frame at a
+/// worker at a time, so the lock is never contended.
+pub type StreamSchedule = Arc<Mutex<darf_core::schedule::Scheduler>>;
+
 /// Who a frame is for; each source gets one turn per round.
 pub type SourceId = u64;
 
@@ -30,6 +36,9 @@ pub struct Job {
     pub source_name: String,
     pub options: FrameOptions,
     pub reply: oneshot::Sender<Result<FrameResult, FrameError>>,
+    /// A stream's schedule (which tracks it) and the frame's time on the stream's clock,
+    /// seconds; `None` for a single frame.
+    pub schedule: Option<(StreamSchedule, f64)>,
     /// Keeps the frame counted as waiting until a worker takes it.
     pub queued: Queued,
     pub enqueued_at: Instant,
@@ -222,12 +231,12 @@ impl Workers {
 
 fn work(mut pipeline: Pipeline, scheduler: &Scheduler, metrics: &Metrics, limits: FrameLimits) {
     while let Some(job) = scheduler.next() {
-        let Job { bytes, index, source_name, options, reply, queued, enqueued_at } = job;
+        let Job { bytes, index, source_name, options, reply, queued, enqueued_at, schedule } = job;
         drop(queued);
         metrics.observe_stage("queue", enqueued_at.elapsed().as_secs_f64());
         // A panic inside the pipeline must cost one frame, not the worker.
         let outcome = std::panic::catch_unwind(AssertUnwindSafe(|| {
-            process(&mut pipeline, &bytes, index, &source_name, &options, limits, metrics)
+            process(&mut pipeline, &bytes, index, &source_name, &options, schedule.as_ref(), limits, metrics)
         }))
         .unwrap_or_else(|_| Err(FrameError::Internal(format!("the pipeline panicked on {source_name}"))));
         let _ = reply.send(outcome);
@@ -240,6 +249,7 @@ fn process(
     index: u64,
     source_name: &str,
     options: &FrameOptions,
+    schedule: Option<&(StreamSchedule, f64)>,
     limits: FrameLimits,
     metrics: &Metrics,
 ) -> Result<FrameResult, FrameError> {
@@ -258,7 +268,15 @@ fn process(
     let start = Instant::now();
     let frame = darf_core::input::decode_image(bytes, source_name).map_err(|e| FrameError::BadImage(e.to_string()))?;
     metrics.observe_stage("decode", start.elapsed().as_secs_f64());
-    let output = pipeline.process_with(&frame, index, source_name, options).map_err(|e| match e {
+    let output = match schedule {
+        Some((schedule, t)) => {
+            // A panic mid-frame leaves a schedule that is still consistent enough to go on with.
+            let mut schedule = schedule.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
+            pipeline.process_scheduled(&frame, index, *t, source_name, options, &mut schedule)
+        }
+        None => pipeline.process_with(&frame, index, source_name, options),
+    };
+    let output = output.map_err(|e| match e {
         darf_core::Error::Image { .. } => FrameError::BadImage(e.to_string()),
         darf_core::Error::Config(_) => FrameError::BadOptions(e.to_string()),
         other => FrameError::Internal(other.to_string()),
@@ -284,6 +302,7 @@ mod tests {
             source_name: String::new(),
             options: FrameOptions::default(),
             reply,
+            schedule: None,
             queued: Queued::new(gauge),
             enqueued_at: Instant::now(),
         };

@@ -64,11 +64,14 @@ async fn four_streams_at_once_each_get_complete_ordered_results() {
 async fn flooding_in_realtime_mode_reports_drops_and_memory_stays_bounded() {
     let server = Server::start(&["--stream-queue", "2"]);
     let frame = to_jpeg(&kitti_png("000005"));
-    // Warm up the models' buffers so the memory baseline includes them.
-    let ws = connect(&server.ws_url("/v1/stream?mode=lossless"), None).await.expect("connect");
-    run_stream(ws, &vec![frame.clone(); 3], None).await;
+    // Warm up the models' buffers so the memory baseline includes them: a first, smaller
+    // flood, so that every pass the stream's schedule makes has run.
+    let ws = connect(&server.ws_url("/v1/stream"), None).await.expect("connect");
+    run_stream(ws, &vec![frame.clone(); 100], None).await;
     let rss = |t: &str| metric(t, "process_resident_memory_bytes").expect("resident memory exported");
-    let before = rss(&server.metrics().await);
+    let warm = server.metrics().await;
+    let before = rss(&warm);
+    let dropped_before = metric(&warm, "darf_frames_dropped_total").unwrap_or(0.0);
 
     // 400 frames of ~150 kB (about 60 MB) as fast as the socket takes them.
     let n = 400u64;
@@ -82,7 +85,7 @@ async fn flooding_in_realtime_mode_reports_drops_and_memory_stays_bounded() {
     assert!(report.messages.iter().any(|m| m["type"] == "dropped" && m["reason"] == "queue_full"));
 
     let text = server.metrics().await;
-    assert_eq!(metric(&text, "darf_frames_dropped_total"), Some(report.dropped.len() as f64));
+    assert_eq!(metric(&text, "darf_frames_dropped_total"), Some(dropped_before + report.dropped.len() as f64));
     assert_eq!(metric(&text, "darf_queue_depth"), Some(0.0));
     let after = rss(&text);
     let growth = after - before;

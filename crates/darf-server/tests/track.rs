@@ -87,6 +87,17 @@ async fn each_stream_tracks_its_objects_at_the_client_timestamps() {
             }
         }
     }
+    // The stream's schedule: depth and the full frame every 800 ms of its clock, crops between.
+    let ran: Vec<(bool, String)> = full
+        .messages
+        .iter()
+        .map(|m| (m["result"]["ran"]["depth"].as_bool().unwrap(), m["result"]["ran"]["detect"].as_str().unwrap().to_owned()))
+        .collect();
+    let depth_frames = ran.iter().filter(|r| r.0).count();
+    eprintln!("stream of 38 frames at 40 ms: depth on {depth_frames}: {ran:?}");
+    assert_eq!(ran[0], (true, "full".to_owned()), "the first frame gets everything");
+    assert!((2..=8).contains(&depth_frames), "depth on {depth_frames} of 38 frames (1.5 s at 800 ms)");
+    assert!(ran.iter().filter(|r| r.1 != "full").count() >= 25, "{ran:?}");
     let ids = car_ids(&full);
     let car_ids_seen: BTreeSet<u64> = ids.iter().flatten().copied().collect();
     let tracked_frames = ids.iter().filter(|f| !f.is_empty()).count();

@@ -205,24 +205,38 @@ fn neighbours(x: usize, y: usize, width: usize, height: usize) -> impl Iterator<
 
 /// Merges boxes into their union wherever one crop would cost less than two, with each crop
 /// costing its area plus `box_cost` (frame pixels); boxes inside another always merge.
-pub fn merge_boxes(mut boxes: Vec<BBox>, box_cost: f32) -> Vec<BBox> {
+pub fn merge_boxes(boxes: Vec<BBox>, box_cost: f32) -> Vec<BBox> {
+    merge_by_cost(boxes, |b| *b, |a, b| a.union(&b), box_cost)
+}
+
+/// [`merge_boxes`] for items that carry more than their box: `bbox` reads an item's box and
+/// `join` makes one item of two merged ones (its box their union). Sorted top to bottom, then
+/// left to right.
+pub fn merge_by_cost<T>(mut items: Vec<T>, bbox: impl Fn(&T) -> BBox, join: impl Fn(T, T) -> T, box_cost: f32) -> Vec<T> {
     let mut merged = true;
     while merged {
         merged = false;
-        'outer: for i in 0..boxes.len() {
-            for j in i + 1..boxes.len() {
-                let (a, b) = (&boxes[i], &boxes[j]);
-                if a.union(b).area() <= a.area() + b.area() + box_cost {
-                    let b = boxes.swap_remove(j);
-                    boxes[i] = boxes[i].union(&b);
+        'outer: for i in 0..items.len() {
+            for j in i + 1..items.len() {
+                let (a, b) = (bbox(&items[i]), bbox(&items[j]));
+                if a.union(&b).area() <= a.area() + b.area() + box_cost {
+                    // The union takes i's place, as the order of later merges depends on it.
+                    let b = items.swap_remove(j);
+                    let a = items.swap_remove(i);
+                    items.push(join(a, b));
+                    let last = items.len() - 1;
+                    items.swap(i, last);
                     merged = true;
                     break 'outer;
                 }
             }
         }
     }
-    boxes.sort_by(|a, b| a.y1.total_cmp(&b.y1).then(a.x1.total_cmp(&b.x1)));
-    boxes
+    items.sort_by(|a, b| {
+        let (a, b) = (bbox(a), bbox(b));
+        a.y1.total_cmp(&b.y1).then(a.x1.total_cmp(&b.x1))
+    });
+    items
 }
 
 #[cfg(test)]

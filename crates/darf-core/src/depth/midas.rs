@@ -26,14 +26,14 @@ pub struct MidasDepth {
 impl MidasDepth {
     /// Loads `path` with the contract of `preset`. Mean and std come from the model's
     /// `mean`/`std` metadata (three comma-separated numbers) where present.
-    pub fn load(path: &Path, preset: DepthPreset, runtime: &RuntimeConfig) -> Result<Self> {
+    pub fn load(path: &Path, preset: DepthPreset, runtime: &RuntimeConfig, input_size: Option<[u32; 2]>) -> Result<Self> {
         let (size, mut norm) = match preset {
             DepthPreset::MidasSmall => (256, Normalization::IMAGENET),
             _ => (384, Normalization::HALF),
         };
         let session = load_session(path, runtime)?;
         let info = ModelInfo::of(&session, path);
-        let io = DepthIo::check(&info, preset.as_str(), (size, size))?;
+        let io = DepthIo::check_sized(&info, preset.as_str(), (size, size), input_size)?;
         if let Some(mean) = info.metadata.get("mean").and_then(|s| parse_triple(s)) {
             norm.mean = mean;
         }

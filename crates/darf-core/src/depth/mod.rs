@@ -147,15 +147,22 @@ impl DepthPreset {
             DepthPreset::MidasSmall => "midas_v21_small_256.onnx",
             DepthPreset::DptHybrid => "dpt_hybrid_384.onnx",
             DepthPreset::DptLarge => "dpt_large_384.onnx",
-            DepthPreset::Rtmonodepth => "rtmonodepth_s_640x192.onnx",
+            DepthPreset::Rtmonodepth => "rtmonodepth_s_dyn_int8.onnx",
         }
     }
 
     /// Loads the model at `path` with this preset's contract.
     pub fn load(&self, path: &Path, runtime: &RuntimeConfig) -> Result<Box<dyn DepthEstimator>> {
+        self.load_sized(path, runtime, None)
+    }
+
+    /// [`load`](Self::load), running a model with free input dims at `input_size` (`[w, h]`; the
+    /// network's downsampling decides which sizes it takes) instead of the preset's size; a
+    /// fixed-size model must match it.
+    pub fn load_sized(&self, path: &Path, runtime: &RuntimeConfig, input_size: Option<[u32; 2]>) -> Result<Box<dyn DepthEstimator>> {
         Ok(match self {
-            DepthPreset::Rtmonodepth => Box::new(RtMonoDepth::load(path, runtime)?),
-            _ => Box::new(MidasDepth::load(path, *self, runtime)?),
+            DepthPreset::Rtmonodepth => Box::new(RtMonoDepth::load(path, runtime, input_size)?),
+            _ => Box::new(MidasDepth::load(path, *self, runtime, input_size)?),
         })
     }
 }
@@ -186,6 +193,24 @@ pub(crate) struct DepthIo {
 }
 
 impl DepthIo {
+    /// [`check`](Self::check) at a requested size: the size free dims take, and the size fixed
+    /// dims must have.
+    pub fn check_sized(info: &ModelInfo, preset: &str, default: (u32, u32), requested: Option<[u32; 2]>) -> Result<Self> {
+        let Some([w, h]) = requested else { return DepthIo::check(info, preset, default) };
+        let refuse = |detail: String| Error::Contract { path: info.path.clone(), preset: preset.to_owned(), detail };
+        if w == 0 || h == 0 || w % 16 != 0 || h % 16 != 0 {
+            return Err(refuse(format!("depth.input_size {w}×{h}: both sides must be positive multiples of 16")));
+        }
+        let io = DepthIo::check(info, preset, (w, h))?;
+        if io.input_size != (w, h) {
+            return Err(refuse(format!(
+                "its input is fixed at {}×{}, so depth.input_size {w}×{h} needs a model with free input dims",
+                io.input_size.0, io.input_size.1
+            )));
+        }
+        Ok(io)
+    }
+
     pub fn check(info: &ModelInfo, preset: &str, expected: (u32, u32)) -> Result<Self> {
         let (ew, eh) = expected;
         let want_in = format!("[1, 3, {eh}, {ew}]");

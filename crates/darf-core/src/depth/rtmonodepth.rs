@@ -1,4 +1,5 @@
-//! RT-MonoDepth-S: metric depth for a KITTI-like camera from a stretched 640×192 input.
+//! RT-MonoDepth-S: metric depth for a KITTI-like camera from a stretched 640×192 input (or
+//! another size, for the export with free input dims).
 
 use std::path::Path;
 
@@ -16,7 +17,8 @@ const MAX_DISP: f32 = 10.0;
 /// Scale from the network's stereo baseline units to metres.
 const STEREO_SCALE: f32 = 5.4;
 
-/// RT-MonoDepth-S (`rtmonodepth_s_640x192.onnx`).
+/// RT-MonoDepth-S (`rtmonodepth_s_640x192.onnx`, or `rtmonodepth_s_dyn_int8.onnx`, its int8
+/// export with free input dims and the default: as accurate on KITTI and 1.3× faster).
 pub struct RtMonoDepth {
     session: Session,
     io: DepthIo,
@@ -24,10 +26,11 @@ pub struct RtMonoDepth {
 }
 
 impl RtMonoDepth {
-    pub fn load(path: &Path, runtime: &RuntimeConfig) -> Result<Self> {
+    /// Loads the model; one with free input dims runs at `input_size` (`[w, h]`), else 640×192.
+    pub fn load(path: &Path, runtime: &RuntimeConfig, input_size: Option<[u32; 2]>) -> Result<Self> {
         let session = load_session(path, runtime)?;
         let info = ModelInfo::of(&session, path);
-        let io = DepthIo::check(&info, "rtmonodepth", (640, 192))?;
+        let io = DepthIo::check_sized(&info, "rtmonodepth", (640, 192), input_size)?;
         Ok(RtMonoDepth { session, io, buffer: Vec::new() })
     }
 }

@@ -45,7 +45,9 @@ impl FrameSink for ImageDirSink {
                 .map_or_else(|| format!("frame_{:06}", result.frame), |s| s.to_string_lossy().into_owned()),
         };
         self.save(&annotate::annotate(image, result, self.ttc_warning_s), format!("{stem}.darf.png"))?;
-        let mut depth = annotate::colourise_depth(&output.depth);
+        // Video frames between depth passes show the latest depth map.
+        let Some(depth) = &output.depth else { return Ok(()) };
+        let mut depth = annotate::colourise_depth(depth);
         annotate::draw_roi(&mut depth, &output.roi.boxes);
         self.save(&depth, format!("{stem}.depth.png"))
     }

@@ -147,9 +147,11 @@ impl FrameSink for McapSink {
         }
         self.publish(1, ns, &json!({"circles": [], "points": points, "texts": texts}))?;
 
-        let depth = annotate::colourise_depth(&output.depth);
-        let jpeg = encode_jpeg(&depth, JPEG_QUALITY).map_err(|e| self.error(e))?;
-        self.publish(2, ns, &compressed(&ts, &jpeg))?;
+        // Depth is published when it was computed, on the frame it belongs to.
+        if let (true, Some(depth)) = (result.ran.depth, &output.depth) {
+            let jpeg = encode_jpeg(&annotate::colourise_depth(depth), JPEG_QUALITY).map_err(|e| self.error(e))?;
+            self.publish(2, ns, &compressed(&ts, &jpeg))?;
+        }
 
         let value = serde_json::to_value(result).map_err(|e| self.error(e))?;
         self.publish(3, ns, &value)?;

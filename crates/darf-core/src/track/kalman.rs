@@ -116,6 +116,11 @@ impl BoxFilter {
         BBox::new((cx - w / 2.0) as f32, (cy - h / 2.0) as f32, (cx + w / 2.0) as f32, (cy + h / 2.0) as f32)
     }
 
+    /// Sigma of the box's position, pixels: the larger of the centre's two axes.
+    pub(super) fn position_sigma(&self) -> f64 {
+        self.cov[(0, 0)].max(self.cov[(1, 1)]).max(0.0).sqrt()
+    }
+
     /// The relative growth rate `ḣ / h` (1/s) and its variance. A box's height goes as `1 / Z`,
     /// so this equals `−Ż / Z`, the inverse of the time to collision. `None` for a non-positive
     /// height.

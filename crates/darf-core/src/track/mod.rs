@@ -20,7 +20,7 @@
 //!     let z = 20.0 - 2.0 * t as f32; // approaching at 2 m/s
 //!     let h = 1500.0 / z; // the box grows as 1 / Z
 //!     let bbox = BBox::new(600.0 - h, 300.0 - h / 2.0, 600.0 + h, 300.0 + h / 2.0);
-//!     let out = tracker.update(t, &[TrackInput { bbox, confidence: 0.9, class_id: 2, distance_m: Some(z) }]);
+//!     let out = tracker.update(t, &[TrackInput { bbox, confidence: 0.9, class_id: 2, distance_m: Some(z), centre_offset_m: 0.0 }]);
 //!     // A track is reported once it has been seen `min_hits` (3) frames in a row.
 //!     assert_eq!(out[0].is_some(), frame >= 2);
 //!     if let Some(info) = out[0] {
@@ -49,9 +49,12 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
 use crate::geometry::BBox;
-use crate::output::FrameResult;
+use crate::output::{FrameResult, RangedDetection};
 use kalman::BoxFilter;
 use range::RangeFilter;
+
+/// Measured distances a track's size constant keeps (see `Track::sizes`).
+const SIZE_READINGS: usize = 8;
 
 /// The time step taken when timestamps do not increase (repeated, backwards or not finite):
 /// positive so nothing divides by zero, small enough to leave the state as it was.
@@ -94,6 +97,9 @@ pub struct TrackerConfig {
     /// for an outlier and skipped (three in a row restart the distance filter); 0 turns the
     /// gate off.
     pub range_gate_sigma: f32,
+    /// Sigma of a distance carried by the box's scale change (`Z_ref · h_ref / h`, on frames
+    /// without depth), as a fraction of the distance: the smoothed box height's jitter.
+    pub scale_sigma_rel: f32,
     /// Least closing speed, m/s, for a time to collision where the distance is known.
     pub min_closing_speed_mps: f32,
     /// Least box growth `ḣ / h`, 1/s, for a time to collision from scale alone (0.01 reports
@@ -118,6 +124,7 @@ impl Default for TrackerConfig {
             range_sigma_rel: 0.05,
             range_accel_sigma: 2.0,
             range_gate_sigma: 3.0,
+            scale_sigma_rel: 0.04,
             min_closing_speed_mps: 0.1,
             min_expansion_rate: 0.01,
             ttc_warning_s: crate::sink::DEFAULT_TTC_WARNING_S,
@@ -158,6 +165,7 @@ impl TrackerConfig {
         let positive = [
             ("range_sigma_rel", self.range_sigma_rel),
             ("range_accel_sigma", self.range_accel_sigma),
+            ("scale_sigma_rel", self.scale_sigma_rel),
             ("ttc_warning_s", self.ttc_warning_s),
         ];
         for (name, v) in positive {
@@ -187,6 +195,10 @@ pub struct TrackInput {
     pub class_id: usize,
     /// Measured distance, m, when ranging gave one.
     pub distance_m: Option<f32>,
+    /// How much of `distance_m` is the step from the object's visible surface to its centre
+    /// (ranging's `to_centre`), m: the box's scale follows the surface.
+    #[serde(default)]
+    pub centre_offset_m: f32,
 }
 
 /// Which estimate gave a time to collision (see the [module docs](self#time-to-collision)).
@@ -214,6 +226,36 @@ pub struct TrackInfo {
     pub ttc_s: Option<f32>,
     /// What `ttc_s` came from; `Some` exactly when it is.
     pub ttc_source: Option<TtcSource>,
+    /// The distance the box's scale change carried from the last measured one, m, when the
+    /// detection came without a distance (a frame without depth).
+    pub scaled_distance_m: Option<f32>,
+}
+
+/// A track as it is expected at a time to come, for deciding where to look.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PredictedTrack {
+    /// `None` while the track is tentative.
+    pub track_id: Option<u64>,
+    pub class_id: usize,
+    /// The predicted box.
+    pub bbox: BBox,
+    /// Sigma of the predicted box's position, pixels.
+    pub sigma_px: f32,
+    /// Predicted distance, m.
+    pub distance_m: Option<f32>,
+    pub closing_speed_mps: Option<f32>,
+    pub ttc_s: Option<f32>,
+}
+
+/// A confirmed track that was not looked for this frame: reported from its prediction.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CoastingTrack {
+    pub class_id: usize,
+    /// The predicted box.
+    pub bbox: BBox,
+    /// The confidence of its last detection.
+    pub confidence: f32,
+    pub info: TrackInfo,
 }
 
 /// A confirmed track, as [`Tracker::tracks`] shows it.
@@ -251,11 +293,21 @@ struct Track {
     misses: u32,
     /// Seconds since the last match.
     since_update: f64,
+    /// The last detection's confidence.
+    confidence: f32,
+    /// The object's size constant `K = Z_surface · h` (metres × box pixels: focal length times
+    /// real height), one per measured distance, the latest [`SIZE_READINGS`]: their median
+    /// carries the distance over frames without one, as `K / h + centre offset`.
+    sizes: std::collections::VecDeque<f64>,
+    /// The centre offset of the latest measured distance, m.
+    offset_m: f64,
+    /// Not looked for this frame: neither hit nor missed.
+    coasting: bool,
 }
 
 impl Track {
     fn new(det: &TrackInput, config: &TrackerConfig) -> Option<Self> {
-        Some(Track {
+        let mut track = Track {
             id: 0,
             class_id: det.class_id,
             status: Status::Tentative,
@@ -264,7 +316,44 @@ impl Track {
             hits: 1,
             misses: 0,
             since_update: 0.0,
-        })
+            confidence: det.confidence,
+            sizes: std::collections::VecDeque::with_capacity(SIZE_READINGS),
+            offset_m: 0.0,
+            coasting: false,
+        };
+        track.add_size(det);
+        Some(track)
+    }
+
+    /// Takes a measured distance into the size constant, at the filter's (smoothed) height.
+    fn add_size(&mut self, det: &TrackInput) {
+        let Some(z) = det.distance_m.filter(|z| z.is_finite() && *z > 0.0) else { return };
+        let offset = f64::from(det.centre_offset_m).max(0.0);
+        let surface = f64::from(z) - offset;
+        let h = f64::from(self.kf.bbox().height());
+        if surface > 0.0 && h > 0.0 && (surface * h).is_finite() {
+            if self.sizes.len() == SIZE_READINGS {
+                self.sizes.pop_front();
+            }
+            self.sizes.push_back(surface * h);
+            self.offset_m = offset;
+        }
+    }
+
+    /// The distance the box's scale carries, and its relative sigma: the box's jitter and the
+    /// size constant's error, which shrinks with the readings behind it.
+    fn scaled_distance(&self, config: &TrackerConfig) -> Option<(f32, f32)> {
+        if self.sizes.is_empty() {
+            return None;
+        }
+        let mut k: Vec<f64> = self.sizes.iter().copied().collect();
+        k.sort_by(f64::total_cmp);
+        let k = k[k.len() / 2];
+        let h = f64::from(self.kf.bbox().height());
+        let z = (k / h + self.offset_m) as f32;
+        let n = self.sizes.len() as f32;
+        let sigma = (config.scale_sigma_rel.powi(2) + config.range_sigma_rel.powi(2) / n).sqrt();
+        (z.is_finite() && z > 0.0).then_some((z, sigma))
     }
 
     fn predict(&mut self, dt: f64, config: &TrackerConfig) {
@@ -279,23 +368,39 @@ impl Track {
         self.since_update += dt;
     }
 
-    fn hit(&mut self, det: &TrackInput, config: &TrackerConfig) {
+    /// Takes a matched detection; returns the distance the box's scale carried when the
+    /// detection had none.
+    fn hit(&mut self, det: &TrackInput, config: &TrackerConfig) -> Option<f32> {
         self.kf.update(&det.bbox);
-        if let Some(z) = det.distance_m {
+        let measured = det.distance_m.filter(|z| z.is_finite() && *z > 0.0);
+        let scaled = if measured.is_none() { self.scaled_distance(config) } else { None };
+        let reading = match (measured, scaled) {
+            (Some(z), _) => Some((z, config.range_sigma_rel)),
+            (None, scaled) => scaled,
+        };
+        if let Some((z, sigma)) = reading {
             match &mut self.range {
-                Some(range) => range.update(z, config.range_sigma_rel, config.range_gate_sigma),
-                None => self.range = RangeFilter::new(z, config.range_sigma_rel),
+                Some(range) => range.update(z, sigma, config.range_gate_sigma),
+                None => self.range = RangeFilter::new(z, sigma),
             }
         }
+        if measured.is_some() {
+            self.add_size(det);
+        }
+        let scaled = scaled.map(|(z, _)| z);
+        self.confidence = det.confidence;
+        self.coasting = false;
         self.hits += 1;
         self.misses = 0;
         self.since_update = 0.0;
         if self.status == Status::Lost {
             self.status = Status::Tracked;
         }
+        scaled
     }
 
     fn miss(&mut self) {
+        self.coasting = false;
         self.hits = 0;
         self.misses += 1;
         if self.status == Status::Tracked {
@@ -332,6 +437,7 @@ impl Track {
             closing_speed_mps: self.range.as_ref().and_then(RangeFilter::closing_speed).and_then(finite),
             ttc_s: ttc.map(|(t, _)| t),
             ttc_source: ttc.map(|(_, s)| s),
+            scaled_distance_m: None,
         })
     }
 
@@ -383,6 +489,19 @@ impl Tracker {
     /// Detections with a non-finite or empty box are ignored, as are non-finite or non-positive
     /// distances (the box is still tracked).
     pub fn update(&mut self, timestamp_s: f64, detections: &[TrackInput]) -> Vec<Option<TrackInfo>> {
+        self.update_searched(timestamp_s, detections, |_| true).0
+    }
+
+    /// One frame on which the detector looked only where `searched` says (a predicted box's
+    /// centre in the searched region): a track that was not looked for is neither hit nor
+    /// missed, and comes back among the [`CoastingTrack`]s when it is confirmed. Otherwise as
+    /// [`update`](Self::update).
+    pub fn update_searched(
+        &mut self,
+        timestamp_s: f64,
+        detections: &[TrackInput],
+        searched: impl Fn(&BBox) -> bool,
+    ) -> (Vec<Option<TrackInfo>>, Vec<CoastingTrack>) {
         let dt = self.step(timestamp_s);
         let Tracker { config, tracks, next_id, .. } = self;
         for track in tracks.iter_mut() {
@@ -437,13 +556,18 @@ impl Tracker {
             track_hit[t] = true;
         }
 
+        let mut scaled: Vec<Option<f32>> = vec![None; detections.len()];
         for (d, t) in det_track.iter().enumerate() {
             if let Some(t) = *t {
-                tracks[t].hit(&detections[d], config);
+                scaled[d] = tracks[t].hit(&detections[d], config);
             }
         }
-        for (track, _) in tracks.iter_mut().zip(&track_hit).filter(|(_, &hit)| !hit) {
-            track.miss();
+        for (t, track) in tracks.iter_mut().enumerate().filter(|(t, _)| !track_hit[*t]) {
+            if searched(&predicted[t]) {
+                track.miss();
+            } else {
+                track.coasting = true;
+            }
         }
         for &d in &high {
             if det_track[d].is_none() && detections[d].confidence >= config.new_track_confidence {
@@ -457,28 +581,109 @@ impl Tracker {
             track.confirm_if_due(config.min_hits, next_id);
         }
 
-        let out = det_track.iter().map(|t| t.and_then(|t| tracks[t].info(config))).collect();
+        let out = det_track
+            .iter()
+            .zip(scaled)
+            .map(|(t, scaled)| {
+                let mut info = t.and_then(|t| tracks[t].info(config))?;
+                info.scaled_distance_m = scaled;
+                Some(info)
+            })
+            .collect();
+        let coasting = tracks
+            .iter()
+            .filter(|t| t.coasting)
+            .filter_map(|t| {
+                Some(CoastingTrack { class_id: t.class_id, bbox: t.kf.bbox(), confidence: t.confidence, info: t.info(config)? })
+            })
+            .collect();
         tracks.retain(|t| t.alive(config));
-        out
+        (out, coasting)
+    }
+
+    /// Every live track as it is expected at `timestamp_s`, tentative ones included; the
+    /// tracker itself is left as it is.
+    pub fn predict(&self, timestamp_s: f64) -> Vec<PredictedTrack> {
+        let dt = match self.last_timestamp {
+            Some(last) if (timestamp_s - last).is_finite() && timestamp_s - last > MIN_DT => timestamp_s - last,
+            _ => MIN_DT,
+        };
+        let finite = |v: f64| Some(v as f32).filter(|v| v.is_finite());
+        self.tracks
+            .iter()
+            .filter(|t| t.since_update + dt <= self.config.max_age_s)
+            .map(|t| {
+                let mut t = t.clone();
+                t.predict(dt, &self.config);
+                PredictedTrack {
+                    track_id: (t.status != Status::Tentative).then_some(t.id),
+                    class_id: t.class_id,
+                    bbox: t.kf.bbox(),
+                    sigma_px: t.kf.position_sigma() as f32,
+                    distance_m: t.range.as_ref().and_then(|r| finite(r.distance())),
+                    closing_speed_mps: t.range.as_ref().and_then(RangeFilter::closing_speed).and_then(finite),
+                    ttc_s: t.ttc(&self.config).map(|(ttc, _)| ttc),
+                }
+            })
+            .collect()
     }
 
     /// Tracks one frame's result in place, at its `timestamp_ms` (or `fallback_s` without one):
     /// each detection keeps its per-frame distance as `distance_raw_m`, and a tracked one gets
     /// its id, the smoothed `distance_m`, closing speed and time to collision.
     pub fn track_result(&mut self, result: &mut FrameResult, fallback_s: f64) {
+        self.track_result_searched(result, fallback_s, |_| true, &[]);
+    }
+
+    /// [`track_result`](Self::track_result) for a frame the detector saw only where `searched`
+    /// says: a detection without a distance gets the one its track's scale change carries, and
+    /// each confirmed track that was not looked for is appended from its prediction
+    /// (`predicted: true`), its class named from `class_names`.
+    pub fn track_result_searched(
+        &mut self,
+        result: &mut FrameResult,
+        fallback_s: f64,
+        searched: impl Fn(&BBox) -> bool,
+        class_names: &[String],
+    ) {
         let t = result.timestamp_ms.map_or(fallback_s, |ms| ms / 1e3);
         let inputs: Vec<TrackInput> = result
             .detections
             .iter()
-            .map(|d| TrackInput { bbox: d.bbox, confidence: d.confidence, class_id: d.class_id, distance_m: d.distance_raw_m })
+            .map(|d| TrackInput {
+                bbox: d.bbox,
+                confidence: d.confidence,
+                class_id: d.class_id,
+                distance_m: d.distance_raw_m,
+                centre_offset_m: d.centre_offset_m,
+            })
             .collect();
-        for (det, info) in result.detections.iter_mut().zip(self.update(t, &inputs)) {
+        let (infos, coasting) = self.update_searched(t, &inputs, searched);
+        for (det, info) in result.detections.iter_mut().zip(infos) {
             let Some(info) = info else { continue };
+            det.distance_raw_m = det.distance_raw_m.or(info.scaled_distance_m);
             det.track_id = Some(info.track_id);
             det.distance_m = info.distance_m.or(det.distance_raw_m);
             det.closing_speed_mps = info.closing_speed_mps;
             det.ttc_s = info.ttc_s;
             det.ttc_source = info.ttc_source;
+        }
+        for c in coasting {
+            result.detections.push(RangedDetection {
+                class_id: c.class_id,
+                class: class_names.get(c.class_id).cloned().unwrap_or_else(|| format!("class_{}", c.class_id)),
+                confidence: c.confidence,
+                bbox: c.bbox,
+                relative_depth: f32::NAN,
+                distance_m: c.info.distance_m,
+                distance_raw_m: None,
+                track_id: Some(c.info.track_id),
+                closing_speed_mps: c.info.closing_speed_mps,
+                ttc_s: c.info.ttc_s,
+                ttc_source: c.info.ttc_source,
+                predicted: true,
+                centre_offset_m: 0.0,
+            });
         }
     }
 
@@ -528,6 +733,7 @@ mod tests {
             confidence,
             class_id: 2,
             distance_m,
+            centre_offset_m: 0.0,
         }
     }
 

@@ -1,0 +1,187 @@
+//! The frame scheduler on real video: what runs on which frame, results one per frame in order,
+//! distances on frames without depth, a scene that jumps, and `--schedule every-frame`.
+#![cfg(feature = "video")]
+
+mod common;
+
+use std::path::{Path, PathBuf};
+
+use common::{darf, darf_sub, jsonl, shared, stderr};
+use serde_json::Value;
+
+fn kitti_video() -> PathBuf {
+    shared().join("data/kitti_tracking/0000/video.mp4")
+}
+
+/// Every frame's result of `darf-cli VIDEO --serial` with `extra` options.
+fn run(video: &Path, extra: &[&str]) -> Vec<Value> {
+    let dir = tempfile::tempdir().unwrap();
+    let out_path = dir.path().join("out.jsonl");
+    let mut args = vec![video.to_str().unwrap(), "--jsonl", out_path.to_str().unwrap(), "-q", "--serial"];
+    args.extend_from_slice(extra);
+    let out = darf(&args);
+    assert!(out.status.success(), "{}", stderr(&out));
+    jsonl(&out_path)
+}
+
+fn ran(frame: &Value) -> (bool, String) {
+    (frame["ran"]["depth"].as_bool().unwrap(), frame["ran"]["detect"].as_str().unwrap().to_owned())
+}
+
+fn iou(a: &Value, b: &Value) -> f64 {
+    let f = |v: &Value, i: usize| v[i].as_f64().unwrap();
+    let (ix, iy) = ((f(a, 2).min(f(b, 2)) - f(a, 0).max(f(b, 0))).max(0.0), (f(a, 3).min(f(b, 3)) - f(a, 1).max(f(b, 1))).max(0.0));
+    let area = |v: &Value| (f(v, 2) - f(v, 0)) * (f(v, 3) - f(v, 1));
+    let inter = ix * iy;
+    inter / (area(a) + area(b) - inter)
+}
+
+#[test]
+fn adaptive_schedule_skips_work_and_keeps_every_frame() {
+    let frames = run(&kitti_video(), &[]);
+    assert_eq!(frames.len(), 154, "one result per frame");
+    for (i, f) in frames.iter().enumerate() {
+        assert_eq!(f["frame"], i as u64, "results in order");
+    }
+    let depth = frames.iter().filter(|f| ran(f).0).count();
+    let full = frames.iter().filter(|f| ran(f).1 == "full").count();
+    let crops = frames.iter().filter(|f| ran(f).1 == "roi").count();
+    eprintln!("KITTI 0000 (10 fps): depth on {depth}, full-frame detection on {full}, crops on {crops} of 154 frames");
+    // 800 ms cadences at 10 fps: every 8th frame, plus the early passes.
+    assert!((16..=40).contains(&depth), "depth on {depth} frames");
+    assert!((16..=50).contains(&full), "full-frame detection on {full} frames");
+    assert_eq!(ran(&frames[0]), (true, "full".to_owned()), "the first frame gets everything");
+    assert!(!ran(&frames[1]).0 && ran(&frames[1]).1 != "full", "{}", frames[1]["ran"]);
+
+    // Frames without depth still range their objects, from the tracks.
+    let (mut carried, mut with_speed) = (0, 0);
+    for f in frames.iter().filter(|f| !ran(f).0) {
+        for d in f["detections"].as_array().unwrap() {
+            assert!(d["relative_depth"].is_null(), "no depth map on this frame: {d}");
+            if d["track_id"].is_u64() && d["distance_m"].is_f64() {
+                carried += 1;
+                // A speed needs two distances; a range filter that just restarted has one.
+                with_speed += usize::from(d["closing_speed_mps"].is_f64());
+            }
+        }
+    }
+    assert!(carried >= 200, "tracked objects with distances on frames without depth: {carried}");
+    assert!(with_speed * 10 >= carried * 9, "{with_speed} of {carried} with a closing speed");
+    let predicted = frames.iter().flat_map(|f| f["detections"].as_array().unwrap()).filter(|d| d["predicted"] == true).count();
+    eprintln!("{carried} tracked distances on frames without depth, {predicted} predicted boxes");
+    for d in frames.iter().flat_map(|f| f["detections"].as_array().unwrap()).filter(|d| d["predicted"] == true) {
+        assert!(d["track_id"].is_u64(), "a predicted box belongs to a track: {d}");
+    }
+}
+
+#[test]
+fn highway_clip_at_25_fps_skips_most_passes() {
+    let frames = run(&shared().join("data/video/solidWhiteRight.mp4"), &["--max-frames", "100"]);
+    assert_eq!(frames.len(), 100);
+    let depth = frames.iter().filter(|f| ran(f).0).count();
+    let full = frames.iter().filter(|f| ran(f).1 == "full").count();
+    eprintln!("solidWhiteRight (25 fps), 100 frames: depth on {depth}, full-frame detection on {full}");
+    // 4 s at 800 ms: 5 of each, and a few early ones at most.
+    assert!((5..=15).contains(&depth), "depth on {depth} frames");
+    assert!((5..=15).contains(&full), "full-frame detection on {full} frames");
+}
+
+#[test]
+fn every_frame_schedule_runs_everything_on_every_frame() {
+    let video = shared().join("data/video/test_video.mp4");
+    let frames = run(&video, &["--schedule", "every-frame"]);
+    assert_eq!(frames.len(), 38);
+    for f in &frames {
+        assert!(ran(f).0, "depth on every frame: {}", f["ran"]);
+        assert_ne!(ran(f).1, "none");
+        assert!(f["detections"].as_array().unwrap().iter().all(|d| d["predicted"] == false && d["relative_depth"].is_f64()));
+    }
+    // The staged run (depth and detection on their own threads) gives the same results.
+    let staged = {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("out.jsonl");
+        let out = darf(&[video.to_str().unwrap(), "--schedule", "every-frame", "--jsonl", path.to_str().unwrap(), "-q"]);
+        assert!(out.status.success(), "{}", stderr(&out));
+        jsonl(&path)
+    };
+    let boxes = |fs: &[Value]| -> Vec<Value> { fs.iter().map(|f| f["detections"].clone()).map(|mut d| { strip_timings(&mut d); d }).collect() };
+    assert_eq!(boxes(&frames), boxes(&staged));
+}
+
+fn strip_timings(v: &mut Value) {
+    if let Some(a) = v.as_array_mut() {
+        for d in a {
+            if let Some(o) = d.as_object_mut() {
+                o.retain(|k, _| matches!(k.as_str(), "class" | "bbox" | "track_id"));
+            }
+        }
+    }
+}
+
+/// `video.mp4` of KITTI 0000 with frames `[cut_from, cut_to)` cut out: at frame `cut_from` the
+/// picture jumps to another place of the drive, with other cars near.
+fn cut_video(dir: &Path, cut_from: u32, cut_to: u32) -> PathBuf {
+    let out = dir.join("cut.mp4");
+    let select = format!("select='lt(n\\,{cut_from})+gte(n\\,{cut_to})',setpts=N/10/TB");
+    let status = std::process::Command::new("ffmpeg")
+        .args(["-v", "error", "-y", "-i"])
+        .arg(kitti_video())
+        .args(["-vf", &select, "-r", "10", "-c:v", "libx264", "-pix_fmt", "yuv420p"])
+        .arg(&out)
+        .status()
+        .expect("the ffmpeg command-line tool (Debian package ffmpeg) is installed");
+    assert!(status.success());
+    out
+}
+
+#[test]
+fn an_object_that_appears_close_between_keyframes_is_detected_within_one_frame() {
+    let dir = tempfile::tempdir().unwrap();
+    // Cut at frame 52 (two frames after a keyframe at 800 ms cadence would be frame 48/56).
+    let (cut_from, cut_to) = (52u32, 110u32);
+    let video = cut_video(dir.path(), cut_from, cut_to);
+    let adaptive = run(&video, &[]);
+    let every = run(&video, &["--schedule", "every-frame"]);
+    assert_eq!(adaptive.len(), every.len());
+    let cut = cut_from as usize;
+    eprintln!("around the cut: {:?}", (cut - 2..cut + 3).map(|i| adaptive[i]["ran"].clone()).collect::<Vec<_>>());
+    // The jump itself triggers depth and a full-frame pass.
+    assert_eq!(ran(&adaptive[cut]), (true, "full".to_owned()), "the cut frame: {}", adaptive[cut]["ran"]);
+    // Every near object every-frame finds on the cut frame is detected there too.
+    let near: Vec<&Value> = every[cut]["detections"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|d| d["confidence"].as_f64().unwrap() >= 0.5 && d["distance_raw_m"].as_f64().is_some_and(|z| z < 30.0))
+        .collect();
+    assert!(!near.is_empty(), "the new scene has near objects: {}", every[cut]);
+    for want in near {
+        let found = adaptive[cut]["detections"].as_array().unwrap().iter().any(|d| {
+            d["predicted"] == false && d["class"] == want["class"] && iou(&d["bbox"], &want["bbox"]) >= 0.5
+        });
+        assert!(found, "near {} at {} m not detected on the cut frame", want["class"], want["distance_raw_m"]);
+    }
+}
+
+#[test]
+fn eval_and_bench_report_the_cost_ratio() {
+    let sequence = shared().join("data/kitti_tracking/0000");
+    let out = darf_sub(&["eval", "kitti-tracking"], &[sequence.to_str().unwrap(), "--json", "-q", "--max-frames", "60"]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let v: Value = serde_json::from_slice(&out.stdout).unwrap();
+    let f = |key: &str| v[key].as_f64().unwrap_or_else(|| panic!("{key} is not a number in {v}"));
+    let ratio = f("ms_per_frame") / f("detector_ms_per_frame");
+    assert!((f("cost_ratio") - ratio).abs() < 1e-9, "{v}");
+    assert!(f("near_recall") > 0.0 && f("near_gt_objects") > 0.0, "{v}");
+    assert_eq!(v["schedule"], "adaptive");
+    assert!(v["runs"]["depth"].as_u64().unwrap() < 60 && v["runs"]["frames"] == 60, "{v}");
+    eprintln!("eval kitti-tracking, 60 frames, adaptive: cost_ratio {:.3}", f("cost_ratio"));
+
+    let video = shared().join("data/video/test_video.mp4");
+    let out = darf_sub(&["bench"], &[video.to_str().unwrap(), "--runs", "1", "--max-frames", "20", "--json"]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let b: Value = serde_json::from_slice(&out.stdout).unwrap();
+    let g = |key: &str| b[key].as_f64().unwrap_or_else(|| panic!("{key} is not a number in {b}"));
+    assert!((g("cost_ratio") - g("scheduled_ms_per_frame") / g("detector_ms_per_frame")).abs() < 1e-9, "{b}");
+    assert_eq!(b["schedule"], "adaptive");
+}

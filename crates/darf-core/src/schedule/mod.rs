@@ -1,0 +1,465 @@
+//! What runs on each frame of a video or stream.
+//!
+//! A video is not a pile of independent frames: between two looks at the scene, tracks carry
+//! the objects. The [`Scheduler`] of a stream decides per frame whether the depth net runs and
+//! where the detector looks ([`DetectPlan`]), and then tracks the frame's detections:
+//!
+//! - **Depth** every `depth_interval_ms`, and early (at least `early_depth_gap_ms` after the
+//!   last) when the picture jumps or a confirmed track has no distance yet (something new came
+//!   into view). Between depth frames a detection's distance is its track's, carried by the
+//!   box's scale change `Z_ref · h_ref / h` through the range filter, so every frame still has
+//!   distances, closing speeds and times to collision.
+//! - **Full-frame detection** every `keyframe_interval_ms`, on the first frame and when the
+//!   picture jumps ([`ChangeDetector`]).
+//! - **Between keyframes, detection only where it matters**: crops around the predicted boxes of
+//!   tracks that are near (within `watch_range_m`), closing with a time to collision under
+//!   `watch_ttc_s`, tentative, or without a distance, padded by their uncertainty, each at the
+//!   smallest scale (down to `min_crop_scale`) that keeps its object `crop_object_px` tall;
+//!   and the near components of the latest depth map (DARF's region, the thesis's method) that
+//!   no track explains, nearest first, up to `unexplained_max_share` of the frame. Far, slow tracks coast on their prediction until the next keyframe and are
+//!   reported with `predicted: true`. Crops that would cost `max_crop_share` of a full-frame
+//!   pass or more become one.
+//!
+//! [`ScheduleMode::EveryFrame`] runs depth and DARF-ROI detection on every frame (the method on
+//! still images), and [`ScheduleMode::Interval`] is the plain baseline of video analytics: the
+//! full-frame detector every `keyframe_interval_ms`, the tracker in between, no depth.
+//!
+//! ```
+//! use darf_core::schedule::{ScheduleConfig, ScheduleMode};
+//!
+//! let config = darf_core::Config::from_toml_str("[schedule]\nmode = \"every-frame\"").unwrap();
+//! assert_eq!(config.schedule.mode, ScheduleMode::EveryFrame);
+//! assert_eq!(ScheduleConfig::default().mode, ScheduleMode::Adaptive);
+//! ```
+
+mod change;
+
+use std::sync::Arc;
+
+use image::RgbImage;
+use serde::{Deserialize, Serialize};
+
+pub use change::ChangeDetector;
+
+use crate::darf::regions::merge_by_cost;
+use crate::darf::Roi;
+use crate::depth::DepthMap;
+use crate::error::{Error, Result};
+use crate::geometry::BBox;
+use crate::output::{DetectPass, FrameResult, Ran};
+use crate::roi::{Crop, CropPricing};
+use crate::track::{Tracker, TrackerConfig};
+
+/// How a stream's frames are scheduled.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ScheduleMode {
+    /// Depth on a cadence, full frames on keyframes, crops of what matters in between.
+    Adaptive,
+    /// Depth and DARF-ROI detection on every frame.
+    EveryFrame,
+    /// The full-frame detector every `keyframe_interval_ms`, the tracker in between, no depth.
+    Interval,
+}
+
+impl ScheduleMode {
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            ScheduleMode::Adaptive => "adaptive",
+            ScheduleMode::EveryFrame => "every-frame",
+            ScheduleMode::Interval => "interval",
+        }
+    }
+}
+
+impl std::str::FromStr for ScheduleMode {
+    type Err = Error;
+    fn from_str(s: &str) -> Result<Self> {
+        [ScheduleMode::Adaptive, ScheduleMode::EveryFrame, ScheduleMode::Interval]
+            .into_iter()
+            .find(|m| m.as_str() == s)
+            .ok_or_else(|| Error::Config(format!("unknown schedule `{s}` (known: adaptive, every-frame, interval)")))
+    }
+}
+
+/// The `[schedule]` section: what runs on which frame of a video or stream.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ScheduleConfig {
+    pub mode: ScheduleMode,
+    /// The depth net runs at least this often, ms.
+    pub depth_interval_ms: f64,
+    /// An early depth pass (a jump, a new object without distance) comes at least this long
+    /// after the last, ms.
+    pub early_depth_gap_ms: f64,
+    /// The detector looks at the whole frame at least this often, ms.
+    pub keyframe_interval_ms: f64,
+    /// Tracks nearer than this are looked for on every frame, m.
+    pub watch_range_m: f32,
+    /// Tracks closing with a time to collision under this are looked for on every frame, s.
+    pub watch_ttc_s: f32,
+    /// A track's crop is its predicted box grown by this fraction of its size on each side…
+    pub crop_pad: f32,
+    /// …or by this many sigmas of its predicted position, whichever is more.
+    pub crop_sigmas: f32,
+    /// A track's crop runs at a reduced scale where its object would still be this many
+    /// network pixels tall (near objects are large); 0 keeps the full frame's scale.
+    pub crop_object_px: f32,
+    /// The least scale a crop runs at, relative to the full frame's.
+    pub min_crop_scale: f32,
+    /// What one more detector run costs, in frame pixels of crop at the full frame's scale: crops
+    /// merge where one run over their union costs less than two. A run's fixed cost is about
+    /// 3 ms on 2 cores (an 18 % crop took 7.5 ms in two runs, the full frame 22–26 ms).
+    pub run_cost_px: f32,
+    /// Crops costing this share of a full-frame pass or more run as one full-frame pass.
+    pub max_crop_share: f32,
+    /// Between depth frames, near components of the latest depth map that no track explains
+    /// are looked at while they cover at most this share of the frame (nearest first).
+    pub unexplained_max_share: f32,
+    /// A picture change this many median absolute deviations above the recent median is a
+    /// jump ([`ChangeDetector`]).
+    pub jump_ratio: f32,
+    /// …and at least this many grey levels above it.
+    pub jump_floor: f32,
+}
+
+impl Default for ScheduleConfig {
+    fn default() -> Self {
+        ScheduleConfig {
+            mode: ScheduleMode::Adaptive,
+            depth_interval_ms: 800.0,
+            early_depth_gap_ms: 150.0,
+            keyframe_interval_ms: 800.0,
+            watch_range_m: 30.0,
+            watch_ttc_s: 4.0,
+            crop_pad: 0.25,
+            crop_sigmas: 3.0,
+            crop_object_px: 32.0,
+            min_crop_scale: 0.3,
+            run_cost_px: 60_000.0,
+            max_crop_share: 0.8,
+            unexplained_max_share: 0.1,
+            jump_ratio: 8.0,
+            jump_floor: 6.0,
+        }
+    }
+}
+
+impl ScheduleConfig {
+    /// Checks ranges, and that a coasting track outlives the gap between keyframes.
+    pub fn validate(&self, tracker: &TrackerConfig) -> Result<()> {
+        let err = |m: String| Err(Error::Config(m));
+        for (name, v) in [
+            ("depth_interval_ms", self.depth_interval_ms),
+            ("keyframe_interval_ms", self.keyframe_interval_ms),
+        ] {
+            if !(v.is_finite() && v > 0.0) {
+                return err(format!("schedule.{name} must be positive, got {v}"));
+            }
+        }
+        if !(self.early_depth_gap_ms.is_finite() && self.early_depth_gap_ms >= 0.0) {
+            return err(format!("schedule.early_depth_gap_ms must not be negative, got {}", self.early_depth_gap_ms));
+        }
+        for (name, v) in [
+            ("watch_range_m", self.watch_range_m),
+            ("watch_ttc_s", self.watch_ttc_s),
+            ("crop_pad", self.crop_pad),
+            ("crop_sigmas", self.crop_sigmas),
+            ("crop_object_px", self.crop_object_px),
+            ("run_cost_px", self.run_cost_px),
+            ("unexplained_max_share", self.unexplained_max_share),
+            ("jump_ratio", self.jump_ratio),
+            ("jump_floor", self.jump_floor),
+        ] {
+            if !(v.is_finite() && v >= 0.0) {
+                return err(format!("schedule.{name} must be finite and not negative, got {v}"));
+            }
+        }
+        if !(self.min_crop_scale > 0.0 && self.min_crop_scale <= 1.0) {
+            return err(format!("schedule.min_crop_scale must be in (0, 1], got {}", self.min_crop_scale));
+        }
+        if !(self.max_crop_share > 0.0 && self.max_crop_share <= 1.0) {
+            return err(format!("schedule.max_crop_share must be in (0, 1], got {}", self.max_crop_share));
+        }
+        if self.mode != ScheduleMode::EveryFrame && self.keyframe_interval_ms >= tracker.max_age_s * 1e3 {
+            return err(format!(
+                "schedule.keyframe_interval_ms ({}) must be shorter than tracker.max_age_s ({} s): tracks coasting between keyframes would die before the next one",
+                self.keyframe_interval_ms, tracker.max_age_s
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// Where the detector looks on one frame.
+#[derive(Debug, Clone, PartialEq)]
+pub enum DetectPlan {
+    /// The whole frame.
+    Full,
+    /// DARF's near region of this frame's depth, as the method does on still images.
+    Darf,
+    /// These crops, in frame pixels, each at its own scale.
+    Crops(Vec<Crop>),
+    /// Nowhere.
+    None,
+}
+
+impl DetectPlan {
+    pub fn pass(&self) -> DetectPass {
+        match self {
+            DetectPlan::Full => DetectPass::Full,
+            DetectPlan::Darf | DetectPlan::Crops(_) => DetectPass::Roi,
+            DetectPlan::None => DetectPass::None,
+        }
+    }
+}
+
+/// Frames by what ran on them.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct ScheduleCounts {
+    pub frames: u64,
+    pub depth: u64,
+    pub detect_full: u64,
+    pub detect_roi: u64,
+    pub detect_none: u64,
+    /// Frames the change test called a jump.
+    pub jumps: u64,
+}
+
+/// A DARF component of the latest depth map, with its nearest depth value's nearness.
+#[derive(Debug, Clone, Copy)]
+struct NearComponent {
+    bbox: BBox,
+    /// Nearness (1 = the map's nearest) of the component's nearest pixel, to look at the
+    /// nearest first.
+    nearness: f32,
+}
+
+/// The schedule of one stream: its tracker, the time of each pass, and the latest near region.
+#[derive(Debug, Clone)]
+pub struct Scheduler {
+    config: ScheduleConfig,
+    tracker: Tracker,
+    /// Track at all (`tracker.enabled`); without tracks nothing can be skipped.
+    tracking: bool,
+    change: ChangeDetector,
+    last_depth_s: Option<f64>,
+    last_full_s: Option<f64>,
+    near: Vec<NearComponent>,
+    /// The latest depth map, for drawing frames that have none of their own.
+    depth: Option<Arc<DepthMap>>,
+    jump: bool,
+    wants_depth: bool,
+    counts: ScheduleCounts,
+}
+
+impl Scheduler {
+    /// A stream's schedule. Without tracking (`tracker.enabled = false`) every frame gets the
+    /// every-frame treatment: nothing would carry the objects between looks.
+    pub fn new(config: &ScheduleConfig, tracker: &TrackerConfig) -> Self {
+        let mut config = config.clone();
+        if !tracker.enabled {
+            config.mode = ScheduleMode::EveryFrame;
+        }
+        Scheduler {
+            change: ChangeDetector::new(config.jump_ratio, config.jump_floor),
+            config,
+            tracker: Tracker::new(tracker.clone()),
+            tracking: tracker.enabled,
+            last_depth_s: None,
+            last_full_s: None,
+            near: Vec::new(),
+            depth: None,
+            jump: false,
+            wants_depth: false,
+            counts: ScheduleCounts::default(),
+        }
+    }
+
+    pub fn mode(&self) -> ScheduleMode {
+        self.config.mode
+    }
+
+    pub fn counts(&self) -> ScheduleCounts {
+        self.counts
+    }
+
+    pub fn tracker(&self) -> &Tracker {
+        &self.tracker
+    }
+
+    /// First step of a frame at `t` seconds: whether the depth net runs on it.
+    pub fn wants_depth(&mut self, t: f64, frame: &RgbImage) -> bool {
+        self.counts.frames += 1;
+        let since = |last: Option<f64>| last.map_or(f64::INFINITY, |l| (t - l) * 1e3);
+        let depth = match self.config.mode {
+            ScheduleMode::EveryFrame => true,
+            ScheduleMode::Interval => false,
+            ScheduleMode::Adaptive => {
+                self.jump = self.change.update(frame).1;
+                self.counts.jumps += u64::from(self.jump);
+                let early = (self.jump || self.wants_depth) && since(self.last_depth_s) >= self.config.early_depth_gap_ms;
+                // Time going backwards (a new clock) restarts the cadence.
+                let backwards = self.last_depth_s.is_some_and(|l| t < l);
+                since(self.last_depth_s) >= self.config.depth_interval_ms || early || backwards
+            }
+        };
+        if depth {
+            self.last_depth_s = Some(t);
+            self.wants_depth = false;
+            self.counts.depth += 1;
+        }
+        depth
+    }
+
+    /// The latest depth map.
+    pub fn depth(&self) -> Option<&Arc<DepthMap>> {
+        self.depth.as_ref()
+    }
+
+    /// Takes a fresh depth map and its near region (DARF's ROI), kept to look at what no
+    /// track explains until the next depth frame.
+    pub fn set_depth(&mut self, depth: Arc<DepthMap>, roi: &Roi) {
+        let scale = depth.nearness_scale();
+        self.near = roi
+            .boxes
+            .iter()
+            .map(|b| {
+                let (x0, y0, x1, y1) = b.pixel_range(depth.width, depth.height);
+                let mut nearest = 0.0f32;
+                // A coarse scan is enough to order components.
+                for y in (y0..y1).step_by(4) {
+                    for x in (x0..x1).step_by(4) {
+                        nearest = nearest.max(scale.apply(depth.at(x, y)));
+                    }
+                }
+                NearComponent { bbox: *b, nearness: nearest }
+            })
+            .collect();
+        self.depth = Some(depth);
+    }
+
+    /// Second step: where the detector looks; `pricing` weighs crops against a full-frame pass.
+    pub fn plan_detect(
+        &mut self,
+        t: f64,
+        frame: (u32, u32),
+        pricing: &CropPricing,
+    ) -> DetectPlan {
+        let plan = self.plan(t, frame, pricing);
+        match plan.pass() {
+            DetectPass::Full => {
+                self.last_full_s = Some(t);
+                self.counts.detect_full += 1;
+            }
+            DetectPass::Roi => self.counts.detect_roi += 1,
+            DetectPass::None => self.counts.detect_none += 1,
+        }
+        plan
+    }
+
+    fn plan(
+        &mut self,
+        t: f64,
+        (w, h): (u32, u32),
+        pricing: &CropPricing,
+    ) -> DetectPlan {
+        let keyframe_due = self.last_full_s.is_none_or(|l| t < l || (t - l) * 1e3 >= self.config.keyframe_interval_ms);
+        match self.config.mode {
+            ScheduleMode::EveryFrame => return DetectPlan::Darf,
+            ScheduleMode::Interval => return if keyframe_due { DetectPlan::Full } else { DetectPlan::None },
+            ScheduleMode::Adaptive if keyframe_due || self.jump => return DetectPlan::Full,
+            ScheduleMode::Adaptive => {}
+        }
+        let c = &self.config;
+        let base = pricing.frame_scale();
+        // A track's object is seen well at `crop_object_px`: its crop may run smaller.
+        let scale_for = |object_h: f32| {
+            if c.crop_object_px <= 0.0 || !(object_h > 0.0) {
+                return 1.0;
+            }
+            (c.crop_object_px / (object_h * base)).clamp(c.min_crop_scale, 1.0)
+        };
+        let mut crops: Vec<Crop> = Vec::new();
+        for p in self.tracker.predict(t) {
+            let near = p.distance_m.is_none_or(|z| z <= c.watch_range_m);
+            let closing = p.ttc_s.is_some_and(|ttc| ttc <= c.watch_ttc_s);
+            if p.track_id.is_none() || near || closing {
+                let pad = |side: f32| (c.crop_pad * side).max(c.crop_sigmas * p.sigma_px);
+                let b = p.bbox;
+                let (px, py) = (pad(b.width()), pad(b.height()));
+                let bbox = BBox::new(b.x1 - px, b.y1 - py, b.x2 + px, b.y2 + py).clamp(w as f32, h as f32);
+                crops.push(Crop { bbox, scale: scale_for(b.height()) });
+            }
+        }
+        let frame_area = w as f32 * h as f32;
+        // Near components of the latest depth map that no track explains, nearest first,
+        // within the budget: something new may have come close.
+        let mut unexplained: Vec<&NearComponent> = self
+            .near
+            .iter()
+            .filter(|n| {
+                let covered: f32 = crops.iter().map(|c| c.bbox.intersection(&n.bbox)).sum();
+                covered < 0.5 * n.bbox.area()
+            })
+            .collect();
+        unexplained.sort_by(|a, b| b.nearness.total_cmp(&a.nearness));
+        let mut budget = c.unexplained_max_share * frame_area;
+        for n in unexplained {
+            if n.bbox.area() <= budget {
+                budget -= n.bbox.area();
+                crops.push(Crop { bbox: n.bbox, scale: 1.0 });
+            }
+        }
+        crops.retain(|c| c.bbox.width() >= 2.0 && c.bbox.height() >= 2.0);
+        if crops.is_empty() {
+            return DetectPlan::None;
+        }
+        // A merged crop runs at the larger scale of the two, so neither object is seen worse.
+        let join = |a: Crop, b: Crop| Crop { bbox: a.bbox.union(&b.bbox), scale: a.scale.max(b.scale) };
+        let crops = merge_by_cost(crops, |c| c.bbox, join, c.run_cost_px);
+        let cost: u64 = crops.iter().map(|c| pricing.crop_at(&c.bbox, c.scale)).sum();
+        tracing::debug!(?crops, cost, full = pricing.full(), "crops");
+        if cost as f64 >= f64::from(c.max_crop_share) * pricing.full() as f64 {
+            DetectPlan::Full
+        } else {
+            DetectPlan::Crops(crops)
+        }
+    }
+
+    /// Last step: tracks the frame's detections (searched where `searched` is), appends the
+    /// coasting tracks, and notes what ran. A confirmed track still without a distance asks
+    /// for an early depth pass.
+    pub fn finish(&mut self, result: &mut FrameResult, t: f64, searched: &Roi, ran: Ran, class_names: &[String]) {
+        result.ran = ran;
+        if !self.tracking {
+            return;
+        }
+        // Every frame looks at all DARF keeps, as on still images: a track it misses is missed.
+        let full = ran.detect == DetectPass::Full || self.config.mode == ScheduleMode::EveryFrame;
+        self.tracker.track_result_searched(
+            result,
+            t,
+            |b| {
+                let (cx, cy) = b.centre();
+                full || searched.contains(cx, cy)
+            },
+            class_names,
+        );
+        if self.config.mode == ScheduleMode::Adaptive {
+            self.wants_depth |= result.detections.iter().any(|d| d.track_id.is_some() && !d.predicted && d.distance_m.is_none());
+        }
+    }
+
+    /// Starts the stream afresh (ids go on, see [`Tracker::reset`]).
+    pub fn reset(&mut self) {
+        self.tracker.reset();
+        self.change.reset();
+        self.last_depth_s = None;
+        self.last_full_s = None;
+        self.near.clear();
+        self.depth = None;
+        self.jump = false;
+        self.wants_depth = false;
+    }
+}
