@@ -37,6 +37,7 @@ fn scene(objects: usize) -> Vec<Vec<TrackInput>> {
                         class_id: i % 2 * 2,
                         distance_m: Some(z * (1.0 + jitter() * 0.1)),
                         centre_offset_m: 0.0,
+                        cut: Default::default(),
                     }
                 })
                 .collect()

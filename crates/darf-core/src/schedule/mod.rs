@@ -50,6 +50,10 @@ use crate::output::{DetectPass, FrameResult, Ran};
 use crate::roi::{Crop, CropPricing};
 use crate::track::{Tracker, TrackerConfig};
 
+/// Cadences are met this much early, ms: frame timestamps jitter (a 10 fps video's steps are
+/// 99.99 or 100.01 ms), and a pass due "every 100 ms" must not skip frames for it.
+const CADENCE_SLACK_MS: f64 = 2.0;
+
 /// How a stream's frames are scheduled.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
@@ -301,7 +305,7 @@ impl Scheduler {
                 let early = (self.jump || self.wants_depth) && since(self.last_depth_s) >= self.config.early_depth_gap_ms;
                 // Time going backwards (a new clock) restarts the cadence.
                 let backwards = self.last_depth_s.is_some_and(|l| t < l);
-                since(self.last_depth_s) >= self.config.depth_interval_ms || early || backwards
+                since(self.last_depth_s) >= self.config.depth_interval_ms - CADENCE_SLACK_MS || early || backwards
             }
         };
         if depth {
@@ -364,7 +368,8 @@ impl Scheduler {
         (w, h): (u32, u32),
         pricing: &CropPricing,
     ) -> DetectPlan {
-        let keyframe_due = self.last_full_s.is_none_or(|l| t < l || (t - l) * 1e3 >= self.config.keyframe_interval_ms);
+        let keyframe_due =
+            self.last_full_s.is_none_or(|l| t < l || (t - l) * 1e3 >= self.config.keyframe_interval_ms - CADENCE_SLACK_MS);
         match self.config.mode {
             ScheduleMode::EveryFrame => return DetectPlan::Darf,
             ScheduleMode::Interval => return if keyframe_due { DetectPlan::Full } else { DetectPlan::None },

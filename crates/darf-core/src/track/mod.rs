@@ -20,7 +20,7 @@
 //!     let z = 20.0 - 2.0 * t as f32; // approaching at 2 m/s
 //!     let h = 1500.0 / z; // the box grows as 1 / Z
 //!     let bbox = BBox::new(600.0 - h, 300.0 - h / 2.0, 600.0 + h, 300.0 + h / 2.0);
-//!     let out = tracker.update(t, &[TrackInput { bbox, confidence: 0.9, class_id: 2, distance_m: Some(z), centre_offset_m: 0.0 }]);
+//!     let out = tracker.update(t, &[TrackInput { bbox, confidence: 0.9, class_id: 2, distance_m: Some(z), centre_offset_m: 0.0, cut: Default::default() }]);
 //!     // A track is reported once it has been seen `min_hits` (3) frames in a row.
 //!     assert_eq!(out[0].is_some(), frame >= 2);
 //!     if let Some(info) = out[0] {
@@ -199,6 +199,29 @@ pub struct TrackInput {
     /// (ranging's `to_centre`), m: the box's scale follows the surface.
     #[serde(default)]
     pub centre_offset_m: f32,
+    /// Which frame edges cut the box: a cut side does not follow the object's scale.
+    #[serde(default)]
+    pub cut: Cut,
+}
+
+/// Frame edges a box touches.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Cut {
+    /// The top or bottom edge: the box's height is not the object's.
+    pub vertical: bool,
+    /// The left or right edge: its width is not.
+    pub horizontal: bool,
+}
+
+impl Cut {
+    /// The edges of a `width × height` frame that `b` reaches (within 2 pixels).
+    pub fn of(b: &BBox, width: u32, height: u32) -> Self {
+        const EDGE_PX: f32 = 2.0;
+        Cut {
+            vertical: b.y1 <= EDGE_PX || b.y2 >= height as f32 - EDGE_PX,
+            horizontal: b.x1 <= EDGE_PX || b.x2 >= width as f32 - EDGE_PX,
+        }
+    }
 }
 
 /// Which estimate gave a time to collision (see the [module docs](self#time-to-collision)).
@@ -295,10 +318,12 @@ struct Track {
     since_update: f64,
     /// The last detection's confidence.
     confidence: f32,
-    /// The object's size constant `K = Z_surface · h` (metres × box pixels: focal length times
-    /// real height), one per measured distance, the latest [`SIZE_READINGS`]: their median
-    /// carries the distance over frames without one, as `K / h + centre offset`.
-    sizes: std::collections::VecDeque<f64>,
+    /// The object's size constants `(Z_surface · h, Z_surface · w)` (metres × box pixels: the
+    /// focal length times its real height and width), one per measured distance, the latest
+    /// [`SIZE_READINGS`], each `None` where a frame edge cut that side: their median carries
+    /// the distance over frames without one, as `K / h + centre offset` (by the width where
+    /// the frame's top or bottom cuts the box).
+    sizes: std::collections::VecDeque<(Option<f64>, Option<f64>)>,
     /// The centre offset of the latest measured distance, m.
     offset_m: f64,
     /// Not looked for this frame: neither hit nor missed.
@@ -330,27 +355,34 @@ impl Track {
         let Some(z) = det.distance_m.filter(|z| z.is_finite() && *z > 0.0) else { return };
         let offset = f64::from(det.centre_offset_m).max(0.0);
         let surface = f64::from(z) - offset;
-        let h = f64::from(self.kf.bbox().height());
-        if surface > 0.0 && h > 0.0 && (surface * h).is_finite() {
+        let k = |side: f32, cut: bool| Some(surface * f64::from(side)).filter(|k| !cut && *k > 0.0 && k.is_finite());
+        let reading = (k(self.kf.bbox().height(), det.cut.vertical), k(det.bbox.width(), det.cut.horizontal));
+        if surface > 0.0 && (reading.0.is_some() || reading.1.is_some()) {
             if self.sizes.len() == SIZE_READINGS {
                 self.sizes.pop_front();
             }
-            self.sizes.push_back(surface * h);
+            self.sizes.push_back(reading);
             self.offset_m = offset;
         }
     }
 
     /// The distance the box's scale carries, and its relative sigma: the box's jitter and the
     /// size constant's error, which shrinks with the readings behind it.
-    fn scaled_distance(&self, config: &TrackerConfig) -> Option<(f32, f32)> {
-        if self.sizes.is_empty() {
+    fn scaled_distance(&self, det: &TrackInput, config: &TrackerConfig) -> Option<(f32, f32)> {
+        // The (smoothed) height follows the scale unless the frame's top or bottom cuts the
+        // box; then the detection's own width (the filter's aspect ratio adapts too slowly).
+        let (side, of) = match (det.cut.vertical, det.cut.horizontal) {
+            (false, _) => (self.kf.bbox().height(), 0),
+            (true, false) => (det.bbox.width(), 1),
+            (true, true) => return None,
+        };
+        let mut k: Vec<f64> = self.sizes.iter().filter_map(|r| if of == 0 { r.0 } else { r.1 }).collect();
+        if k.is_empty() {
             return None;
         }
-        let mut k: Vec<f64> = self.sizes.iter().copied().collect();
         k.sort_by(f64::total_cmp);
         let k = k[k.len() / 2];
-        let h = f64::from(self.kf.bbox().height());
-        let z = (k / h + self.offset_m) as f32;
+        let z = (k / f64::from(side) + self.offset_m) as f32;
         let n = self.sizes.len() as f32;
         let sigma = (config.scale_sigma_rel.powi(2) + config.range_sigma_rel.powi(2) / n).sqrt();
         (z.is_finite() && z > 0.0).then_some((z, sigma))
@@ -373,7 +405,7 @@ impl Track {
     fn hit(&mut self, det: &TrackInput, config: &TrackerConfig) -> Option<f32> {
         self.kf.update(&det.bbox);
         let measured = det.distance_m.filter(|z| z.is_finite() && *z > 0.0);
-        let scaled = if measured.is_none() { self.scaled_distance(config) } else { None };
+        let scaled = if measured.is_none() { self.scaled_distance(det, config) } else { None };
         let reading = match (measured, scaled) {
             (Some(z), _) => Some((z, config.range_sigma_rel)),
             (None, scaled) => scaled,
@@ -656,6 +688,7 @@ impl Tracker {
                 class_id: d.class_id,
                 distance_m: d.distance_raw_m,
                 centre_offset_m: d.centre_offset_m,
+                cut: Cut::of(&d.bbox, result.width, result.height),
             })
             .collect();
         let (infos, coasting) = self.update_searched(t, &inputs, searched);
@@ -734,6 +767,7 @@ mod tests {
             class_id: 2,
             distance_m,
             centre_offset_m: 0.0,
+            cut: Cut::default(),
         }
     }
 
@@ -790,6 +824,32 @@ mod tests {
             assert_eq!(b.ttc_source, Some(TtcSource::Scale));
             let scale = b.ttc_s.unwrap();
             assert!((scale / truth - 1.0).abs() < 0.15, "t {t}: scale TTC {scale} vs {truth}");
+        }
+    }
+
+    #[test]
+    fn the_box_scale_carries_distances_between_depth_frames() {
+        // Approaching at 4 m/s, ranged on every 8th frame only; at the end the frame's bottom
+        // cuts the box (its height shrinks), so the width carries the distance instead.
+        let mut tracker = Tracker::new(TrackerConfig::default());
+        for k in 0..40 {
+            let t = k as f64 / FPS;
+            let z = 30.0 - 4.0 * t as f32;
+            let mut det = ahead(z, k % 8 == 0);
+            if k >= 32 {
+                det.bbox.y2 -= 0.3 * det.bbox.height();
+                det.cut = Cut { vertical: true, horizontal: false };
+            }
+            let info = tracker.update(t, &[det])[0];
+            if k >= 2 && k % 8 != 0 {
+                let info = info.expect("tracked");
+                let scaled = info.scaled_distance_m.expect("a distance from the scale");
+                assert!((scaled / z - 1.0).abs() < 0.02, "frame {k}: scaled {scaled} vs {z}");
+                assert!((info.distance_m.unwrap() / z - 1.0).abs() < 0.03, "frame {k}: {info:?} vs {z}");
+                if k >= 12 {
+                    assert!((info.closing_speed_mps.unwrap() - 4.0).abs() < 0.5, "frame {k}: {info:?}");
+                }
+            }
         }
     }
 
