@@ -61,12 +61,7 @@ impl DepthStage {
 
     /// Estimates the depth of one frame, refusing empty frames.
     pub fn run(&mut self, frame: &RgbImage, source: &str) -> Result<FrameDepth> {
-        if frame.width() == 0 || frame.height() == 0 {
-            return Err(Error::Image {
-                source_name: source.to_owned(),
-                detail: format!("frame is {}×{}, nothing to process", frame.width(), frame.height()),
-            });
-        }
+        check_not_empty(frame, source)?;
         let start = Instant::now();
         let depth = self.estimator.estimate(frame)?;
         Ok(FrameDepth { depth, elapsed: start.elapsed() })
@@ -122,8 +117,7 @@ impl DetectStage {
     ) -> Result<FrameOutput> {
         let (mut out, ran) = self.run_frame(frame, depth, index, source, options, Some((t, &mut *schedule)))?;
         let start = Instant::now();
-        let names = self.detector.class_names().to_vec();
-        schedule.finish(&mut out.result, t, &out.roi, ran, &names);
+        schedule.finish(&mut out.result, t, &out.roi, ran, self.detector.class_names());
         let track_ms = start.elapsed().as_secs_f64() * 1e3;
         out.result.timings_ms.ranging += track_ms;
         out.result.timings_ms.total += track_ms;
@@ -147,12 +141,7 @@ impl DetectStage {
             }
             thresholds.confidence = c;
         }
-        if frame.width() == 0 || frame.height() == 0 {
-            return Err(Error::Image {
-                source_name: source.to_owned(),
-                detail: format!("frame is {}×{}, nothing to process", frame.width(), frame.height()),
-            });
-        }
+        check_not_empty(frame, source)?;
         let t_depth = depth.as_ref().map_or(Duration::ZERO, |d| d.elapsed);
         let fresh = match depth {
             Some(FrameDepth { depth, .. }) => {
@@ -256,6 +245,16 @@ impl DetectStage {
         };
         Ok((FrameOutput { result, depth: latest, roi: searched }, ran))
     }
+}
+
+fn check_not_empty(frame: &RgbImage, source: &str) -> Result<()> {
+    if frame.width() == 0 || frame.height() == 0 {
+        return Err(Error::Image {
+            source_name: source.to_owned(),
+            detail: format!("frame is {}×{}, nothing to process", frame.width(), frame.height()),
+        });
+    }
+    Ok(())
 }
 
 /// What a searched region amounts to: the whole frame, part of it, or nothing.

@@ -381,7 +381,8 @@ impl Track {
             return None;
         }
         k.sort_by(f64::total_cmp);
-        let k = k[k.len() / 2];
+        let mid = k.len() / 2;
+        let k = if k.len() % 2 == 1 { k[mid] } else { 0.5 * (k[mid - 1] + k[mid]) };
         let z = (k / f64::from(side) + self.offset_m) as f32;
         let n = self.sizes.len() as f32;
         let sigma = (config.scale_sigma_rel.powi(2) + config.range_sigma_rel.powi(2) / n).sqrt();
