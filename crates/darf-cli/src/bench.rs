@@ -217,9 +217,11 @@ struct Samples {
     ranging: Vec<f64>,
 }
 
-/// Decodes the frames up front, so decoding is outside every timing: each with its name and
-/// its time in seconds; the frame rate for a video.
-fn read_frames(input: &str, max: u64) -> Result<(Vec<(String, RgbImage, f64)>, Option<f64>)> {
+/// Decoded frames: name, image, time in seconds.
+type Frames = Vec<(String, RgbImage, f64)>;
+
+/// Decodes the frames up front, so decoding is outside every timing; the frame rate for a video.
+fn read_frames(input: &str, max: u64) -> Result<(Frames, Option<f64>)> {
     let selection = Selection { start: 0, every: 1, max: Some(max) };
     let (info, items) = source::open(input, selection, Duration::from_secs(30), Arc::new(AtomicBool::new(false)))?;
     let frame_s = 1.0 / info.fps.unwrap_or(1.0);

@@ -125,7 +125,7 @@ pub fn run(args: RunArgs) -> Result<ExitCode> {
     // Open the source first, so a bad input is refused before models load.
     let (info, items) = source::open(&input, selection, timeout, stop.clone())?;
     // Frames of a video are scheduled and tracked; unrelated images each get the whole method.
-    let scheduled = info.is_video.then(|| config.schedule.mode);
+    let scheduled = info.is_video.then_some(config.schedule.mode);
     // Depth and detection on two threads (still images, or depth on every frame) run at the
     // same time: half the cores each, rather than two thread pools contending for every core.
     let split = !args.serial && scheduled.is_none_or(|m| m == ScheduleMode::EveryFrame);

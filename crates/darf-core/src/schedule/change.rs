@@ -127,7 +127,7 @@ mod tests {
     fn frame(x: u32, noise: u8) -> RgbImage {
         RgbImage::from_fn(320, 120, |px, py| {
             let base = ((px + py) % 200) as u8 / 2 + noise;
-            if px >= x && px < x + 40 && py >= 40 && py < 80 {
+            if (x..x + 40).contains(&px) && (40..80).contains(&py) {
                 image::Rgb([250, 250, 250])
             } else {
                 image::Rgb([base, base, base])

@@ -380,7 +380,7 @@ impl Scheduler {
         let base = pricing.frame_scale();
         // A track's object is seen well at `crop_object_px`: its crop may run smaller.
         let scale_for = |object_h: f32| {
-            if c.crop_object_px <= 0.0 || !(object_h > 0.0) {
+            if c.crop_object_px <= 0.0 || object_h.is_nan() || object_h <= 0.0 {
                 return 1.0;
             }
             (c.crop_object_px / (object_h * base)).clamp(c.min_crop_scale, 1.0)
