@@ -275,9 +275,8 @@ fn detect_step(detect: &mut DetectStage, schedule: Option<&mut Schedule>, next: 
             let options = FrameOptions::default();
             let outcome = match schedule {
                 Some(s) => {
+                    // Every frame has its depth here (every-frame schedule).
                     let t = s.time_of(index, timestamp_ms);
-                    // Every frame has its depth here: the schedule only counts it.
-                    s.scheduler.wants_depth(t, &image);
                     detect.run_scheduled(&image, Some(depth), index, t, &source, &options, &mut s.scheduler)
                 }
                 None => detect.run(&image, depth, index, &source, &options),

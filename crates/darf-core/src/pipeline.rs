@@ -100,7 +100,7 @@ impl DetectStage {
         source: &str,
         options: &FrameOptions,
     ) -> Result<FrameOutput> {
-        Ok(self.run_frame(frame, Some(depth), index, source, options, None)?.0)
+        self.run_frame(frame, Some(depth), index, source, options, None)
     }
 
     /// Finishes one frame of a stream under its schedule: `depth` is the frame's own when
@@ -115,9 +115,9 @@ impl DetectStage {
         options: &FrameOptions,
         schedule: &mut Scheduler,
     ) -> Result<FrameOutput> {
-        let (mut out, ran) = self.run_frame(frame, depth, index, source, options, Some((t, &mut *schedule)))?;
+        let mut out = self.run_frame(frame, depth, index, source, options, Some((t, &mut *schedule)))?;
         let start = Instant::now();
-        schedule.finish(&mut out.result, t, &out.roi, ran, self.detector.class_names());
+        schedule.finish(&mut out.result, t, &out.roi, self.detector.class_names());
         let track_ms = start.elapsed().as_secs_f64() * 1e3;
         out.result.timings_ms.ranging += track_ms;
         out.result.timings_ms.total += track_ms;
@@ -132,7 +132,7 @@ impl DetectStage {
         source: &str,
         options: &FrameOptions,
         schedule: Option<(f64, &mut Scheduler)>,
-    ) -> Result<(FrameOutput, Ran)> {
+    ) -> Result<FrameOutput> {
         let use_darf = options.darf.unwrap_or(self.config.darf.enabled);
         let mut thresholds = self.config.detector.thresholds();
         if let Some(c) = options.confidence {
@@ -168,7 +168,7 @@ impl DetectStage {
                     schedule.set_depth(d.clone(), roi);
                 }
                 let pricing = CropPricing::new(self.detector.input_shape(), frame.width(), frame.height(), imgsz);
-                let plan = schedule.plan_detect(t, frame.dimensions(), &pricing);
+                let plan = schedule.plan_detect(t, &pricing);
                 (plan, schedule.depth().cloned())
             }
             None => (DetectPlan::Darf, fresh.clone()),
@@ -224,7 +224,6 @@ impl DetectStage {
         let t_all = start.elapsed();
 
         let ms = |d: Duration| d.as_secs_f64() * 1e3;
-        let ran = Ran { depth: fresh.is_some(), detect: detect_pass };
         let result = FrameResult {
             frame: index,
             source: source.to_owned(),
@@ -234,7 +233,7 @@ impl DetectStage {
             roi: RoiSummary { boxes: searched.boxes.clone(), fraction: searched.fraction },
             detections,
             ranging: info,
-            ran,
+            ran: Ran { depth: fresh.is_some(), detect: detect_pass },
             timings_ms: Timings {
                 depth: ms(t_depth),
                 darf: ms(t_darf),
@@ -243,7 +242,7 @@ impl DetectStage {
                 total: ms(t_depth + t_all),
             },
         };
-        Ok((FrameOutput { result, depth: latest, roi: searched }, ran))
+        Ok(FrameOutput { result, depth: latest, roi: searched })
     }
 }
 

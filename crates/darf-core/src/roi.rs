@@ -52,6 +52,11 @@ impl CropPricing {
         w as u64 * h as u64 + RUN_COST_INPUT_PX
     }
 
+    /// The frame's `(width, height)`.
+    pub fn frame_size(&self) -> (u32, u32) {
+        (self.width, self.height)
+    }
+
     /// Network pixels per frame pixel on the full frame.
     pub fn frame_scale(&self) -> f32 {
         self.scale
@@ -83,13 +88,20 @@ pub fn detect_in_crops(
 ) -> Result<(Vec<Detection>, DetectCost)> {
     let scale = detector.input_shape().frame_scale(frame.width(), frame.height(), imgsz);
     let (all, cost) = run_crops(detector, frame, crops, scale, thresholds)?;
+    let inside = |cx: f32, cy: f32| crops.iter().any(|c| cx >= c.bbox.x1 && cx < c.bbox.x2 && cy >= c.bbox.y1 && cy < c.bbox.y2);
+    Ok((merge_inside(all, thresholds, inside), cost))
+}
+
+/// The crops' boxes merged by class-aware NMS, those whose centre `inside` accepts, at most
+/// `max_detections`.
+fn merge_inside(all: Vec<Detection>, thresholds: &Thresholds, inside: impl Fn(f32, f32) -> bool) -> Vec<Detection> {
     let mut merged = nms(all, thresholds.iou);
     merged.retain(|d| {
         let (cx, cy) = d.bbox.centre();
-        crops.iter().any(|c| cx >= c.bbox.x1 && cx < c.bbox.x2 && cy >= c.bbox.y1 && cy < c.bbox.y2)
+        inside(cx, cy)
     });
     merged.truncate(thresholds.max_detections);
-    Ok((merged, cost))
+    merged
 }
 
 /// Runs the detector on each crop at `frame_scale × crop.scale`; boxes in frame pixels.
@@ -153,11 +165,9 @@ pub fn detect_in_roi(
     imgsz: u32,
     thresholds: &Thresholds,
 ) -> Result<(Vec<Detection>, DetectCost)> {
-    let shape = detector.input_shape();
-    let scale = shape.frame_scale(frame.width(), frame.height(), imgsz);
     // Crops round up to the stride and each run has its fixed cost: where they would cost as
     // much as the whole frame, one full-frame run does it, filtered by the mask all the same.
-    let pricing = CropPricing::new(shape, frame.width(), frame.height(), imgsz);
+    let pricing = CropPricing::new(detector.input_shape(), frame.width(), frame.height(), imgsz);
     let crops_px: u64 = roi.boxes.iter().map(|b| pricing.crop(b)).sum();
     let boxes = if crops_px >= pricing.full() {
         vec![BBox::new(0.0, 0.0, frame.width() as f32, frame.height() as f32)]
@@ -165,12 +175,6 @@ pub fn detect_in_roi(
         roi.boxes.clone()
     };
     let crops: Vec<Crop> = boxes.into_iter().map(|bbox| Crop { bbox, scale: 1.0 }).collect();
-    let (all, cost) = run_crops(detector, frame, &crops, scale, thresholds)?;
-    let mut merged = nms(all, thresholds.iou);
-    merged.retain(|d| {
-        let (cx, cy) = d.bbox.centre();
-        roi.contains(cx, cy)
-    });
-    merged.truncate(thresholds.max_detections);
-    Ok((merged, cost))
+    let (all, cost) = run_crops(detector, frame, &crops, pricing.frame_scale(), thresholds)?;
+    Ok((merge_inside(all, thresholds, |cx, cy| roi.contains(cx, cy)), cost))
 }

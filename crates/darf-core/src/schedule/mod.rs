@@ -7,8 +7,8 @@
 //! - **Depth** every `depth_interval_ms`, and early (at least `early_depth_gap_ms` after the
 //!   last) when the picture jumps or a confirmed track has no distance yet (something new came
 //!   into view). Between depth frames a detection's distance is its track's, carried by the
-//!   box's scale change `Z_ref · h_ref / h` through the range filter, so every frame still has
-//!   distances, closing speeds and times to collision.
+//!   box's scale (`K / h`, `K` the object's size constant from its measured distances) through
+//!   the range filter, so every frame still has distances, closing speeds and times to collision.
 //! - **Full-frame detection** every `keyframe_interval_ms`, on the first frame and when the
 //!   picture jumps ([`ChangeDetector`]).
 //! - **Between keyframes, detection only where it matters**: crops around the predicted boxes of
@@ -16,8 +16,9 @@
 //!   `watch_ttc_s`, tentative, or without a distance, padded by their uncertainty, each at the
 //!   smallest scale (down to `min_crop_scale`) that keeps its object `crop_object_px` tall;
 //!   and the near components of the latest depth map (DARF's region, the thesis's method) that
-//!   no track explains, nearest first, up to `unexplained_max_share` of the frame. Far, slow tracks coast on their prediction until the next keyframe and are
-//!   reported with `predicted: true`. Crops that would cost `max_crop_share` of a full-frame
+//!   no track explains, nearest first, up to `unexplained_max_share` of the frame. Far, slow
+//!   tracks coast on their prediction until the next keyframe and are reported with
+//!   `predicted: true`. Crops that would cost `max_crop_share` of a full-frame
 //!   pass or more become one.
 //!
 //! [`ScheduleMode::EveryFrame`] runs depth and DARF-ROI detection on every frame (the method on
@@ -46,7 +47,7 @@ use crate::darf::Roi;
 use crate::depth::DepthMap;
 use crate::error::{Error, Result};
 use crate::geometry::BBox;
-use crate::output::{DetectPass, FrameResult, Ran};
+use crate::output::{DetectPass, FrameResult};
 use crate::roi::{Crop, CropPricing};
 use crate::track::{Tracker, TrackerConfig};
 
@@ -112,8 +113,9 @@ pub struct ScheduleConfig {
     /// The least scale a crop runs at, relative to the full frame's.
     pub min_crop_scale: f32,
     /// What one more detector run costs, in frame pixels of crop at the full frame's scale: crops
-    /// merge where one run over their union costs less than two. A run's fixed cost is about
-    /// 3 ms on 2 cores (an 18 % crop took 7.5 ms in two runs, the full frame 22–26 ms).
+    /// merge where one run over their union costs less than two. Measured on 2 cores, YOLOv8n
+    /// costs about 0.8 ms a run plus 0.14 ms per thousand input pixels, so this is generous;
+    /// 20 000 to 120 000 made no measurable difference on KITTI 0000.
     pub run_cost_px: f32,
     /// Crops costing this share of a full-frame pass or more run as one full-frame pass.
     pub max_crop_share: f32,
@@ -208,16 +210,6 @@ pub enum DetectPlan {
     None,
 }
 
-impl DetectPlan {
-    pub fn pass(&self) -> DetectPass {
-        match self {
-            DetectPlan::Full => DetectPass::Full,
-            DetectPlan::Darf | DetectPlan::Crops(_) => DetectPass::Roi,
-            DetectPlan::None => DetectPass::None,
-        }
-    }
-}
-
 /// Frames by what ran on them.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
 pub struct ScheduleCounts {
@@ -294,7 +286,6 @@ impl Scheduler {
 
     /// First step of a frame at `t` seconds: whether the depth net runs on it.
     pub fn wants_depth(&mut self, t: f64, frame: &RgbImage) -> bool {
-        self.counts.frames += 1;
         let since = |last: Option<f64>| last.map_or(f64::INFINITY, |l| (t - l) * 1e3);
         let depth = match self.config.mode {
             ScheduleMode::EveryFrame => true,
@@ -311,7 +302,6 @@ impl Scheduler {
         if depth {
             self.last_depth_s = Some(t);
             self.wants_depth = false;
-            self.counts.depth += 1;
         }
         depth
     }
@@ -344,30 +334,16 @@ impl Scheduler {
     }
 
     /// Second step: where the detector looks; `pricing` weighs crops against a full-frame pass.
-    pub fn plan_detect(
-        &mut self,
-        t: f64,
-        frame: (u32, u32),
-        pricing: &CropPricing,
-    ) -> DetectPlan {
-        let plan = self.plan(t, frame, pricing);
-        match plan.pass() {
-            DetectPass::Full => {
-                self.last_full_s = Some(t);
-                self.counts.detect_full += 1;
-            }
-            DetectPass::Roi => self.counts.detect_roi += 1,
-            DetectPass::None => self.counts.detect_none += 1,
+    pub fn plan_detect(&mut self, t: f64, pricing: &CropPricing) -> DetectPlan {
+        let plan = self.plan(t, pricing);
+        if plan == DetectPlan::Full {
+            self.last_full_s = Some(t);
         }
         plan
     }
 
-    fn plan(
-        &mut self,
-        t: f64,
-        (w, h): (u32, u32),
-        pricing: &CropPricing,
-    ) -> DetectPlan {
+    fn plan(&mut self, t: f64, pricing: &CropPricing) -> DetectPlan {
+        let (w, h) = pricing.frame_size();
         let keyframe_due =
             self.last_full_s.is_none_or(|l| t < l || (t - l) * 1e3 >= self.config.keyframe_interval_ms - CADENCE_SLACK_MS);
         match self.config.mode {
@@ -432,11 +408,19 @@ impl Scheduler {
         }
     }
 
-    /// Last step: tracks the frame's detections (searched where `searched` is), appends the
-    /// coasting tracks, and notes what ran. A confirmed track still without a distance asks
-    /// for an early depth pass.
-    pub fn finish(&mut self, result: &mut FrameResult, t: f64, searched: &Roi, ran: Ran, class_names: &[String]) {
-        result.ran = ran;
+    /// Last step: counts what ran (`result.ran`), tracks the frame's detections (searched where
+    /// `searched` is) and appends the coasting tracks. A confirmed track still without a
+    /// distance asks for an early depth pass.
+    pub fn finish(&mut self, result: &mut FrameResult, t: f64, searched: &Roi, class_names: &[String]) {
+        let ran = result.ran;
+        let c = &mut self.counts;
+        c.frames += 1;
+        c.depth += u64::from(ran.depth);
+        match ran.detect {
+            DetectPass::Full => c.detect_full += 1,
+            DetectPass::Roi => c.detect_roi += 1,
+            DetectPass::None => c.detect_none += 1,
+        }
         if !self.tracking {
             return;
         }

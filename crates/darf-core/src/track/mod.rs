@@ -637,10 +637,7 @@ impl Tracker {
     /// Every live track as it is expected at `timestamp_s`, tentative ones included; the
     /// tracker itself is left as it is.
     pub fn predict(&self, timestamp_s: f64) -> Vec<PredictedTrack> {
-        let dt = match self.last_timestamp {
-            Some(last) if (timestamp_s - last).is_finite() && timestamp_s - last > MIN_DT => timestamp_s - last,
-            _ => MIN_DT,
-        };
+        let dt = self.dt_to(timestamp_s);
         let finite = |v: f64| Some(v as f32).filter(|v| v.is_finite());
         self.tracks
             .iter()
@@ -740,14 +737,19 @@ impl Tracker {
 
     /// The time since the previous frame, [`MIN_DT`] when timestamps do not increase.
     fn step(&mut self, timestamp_s: f64) -> f64 {
-        let dt = match self.last_timestamp {
-            Some(last) if (timestamp_s - last).is_finite() && timestamp_s - last > MIN_DT => timestamp_s - last,
-            _ => MIN_DT,
-        };
+        let dt = self.dt_to(timestamp_s);
         if timestamp_s.is_finite() {
             self.last_timestamp = Some(timestamp_s);
         }
         dt
+    }
+
+    /// The time from the previous frame to `timestamp_s`, [`MIN_DT`] when it does not increase.
+    fn dt_to(&self, timestamp_s: f64) -> f64 {
+        match self.last_timestamp {
+            Some(last) if (timestamp_s - last).is_finite() && timestamp_s - last > MIN_DT => timestamp_s - last,
+            _ => MIN_DT,
+        }
     }
 }
 
