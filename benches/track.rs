@@ -38,6 +38,7 @@ fn scene(objects: usize) -> Vec<Vec<TrackInput>> {
                         distance_m: Some(z * (1.0 + jitter() * 0.1)),
                         centre_offset_m: 0.0,
                         cut: Default::default(),
+                        horizon: None,
                     }
                 })
                 .collect()

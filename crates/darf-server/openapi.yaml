@@ -88,6 +88,7 @@ components:
           required: [depth, detect]
           properties:
             depth: { type: boolean, description: "The depth net ran on this frame; otherwise distances come from the tracks." }
+            depth_frame: { type: integer, minimum: 0, description: "The earlier frame whose picture the map is of, where depth runs beside the frames (`schedule.depth_async`, darf-cli's `--depth-async`); absent when it is this frame's own, as on every frame the server processes." }
             detect: { enum: [full, roi, none], description: "Where the detector looked: the whole frame, crops, or nowhere." }
         timings_ms:
           type: object

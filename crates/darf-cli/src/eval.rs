@@ -145,7 +145,6 @@ fn kitti_tracking(args: CommonArgs) -> Result<std::process::ExitCode> {
     let (info, items) = source::open(&video, selection, Duration::from_secs(10), Arc::new(AtomicBool::new(false)))?;
     let mut pipeline = Pipeline::new(&config).context("loading models")?;
     pipeline.set_camera(Some(camera))?;
-    let mut schedule = pipeline.scheduler();
     // One untimed pass of both networks, so that their first-run set-up is in no timing.
     if let Some(Ok(Item::Frame { image, .. })) = source::open(&video, Selection { start: 0, every: 1, max: Some(1) }, Duration::from_secs(10), Arc::new(AtomicBool::new(false)))?.1.next() {
         pipeline.process(&image, 0, &video)?;
@@ -173,7 +172,8 @@ fn kitti_tracking(args: CommonArgs) -> Result<std::process::ExitCode> {
             }
         })
         .flatten();
-    let run = track_frames(&mut pipeline, &mut schedule, &video, frames, true, |r| {
+    let mut stream = darf_core::StreamPipeline::new(pipeline);
+    let run = track_frames(&mut stream, &video, frames, true, |r| {
         bar.inc(1);
         bar.set_message(format!("frame {}", r.frame));
     })?;
@@ -186,8 +186,11 @@ fn kitti_tracking(args: CommonArgs) -> Result<std::process::ExitCode> {
     let accuracy = evaluate_tracking(&labels, tracked, &TrackingEvalOptions::default());
     let detector_ms = run.detector_ms_per_frame.unwrap_or(f64::NAN);
     let report = TrackingCostReport {
-        schedule: schedule.mode().as_str(),
+        schedule: stream.scheduler().mode().as_str(),
+        depth_beside: stream.depth_beside(),
         ms_per_frame: run.ms_per_frame,
+        p95_frame_wall_ms: run.p95_frame_wall_ms,
+        max_frame_wall_ms: run.max_frame_wall_ms,
         detector_ms_per_frame: detector_ms,
         cost_ratio: run.ms_per_frame / detector_ms,
         depth_ms_per_frame: run.depth_ms_per_frame,
@@ -204,8 +207,14 @@ fn kitti_tracking(args: CommonArgs) -> Result<std::process::ExitCode> {
 #[derive(Debug, serde::Serialize)]
 struct TrackingCostReport {
     schedule: &'static str,
-    /// Mean wall time of the whole pipeline per frame, ms.
+    /// The depth net ran on its own thread beside the frames.
+    depth_beside: bool,
+    /// Mean compute time of the whole pipeline per frame, ms (each stage's time, a depth pass
+    /// once, on whichever thread).
     ms_per_frame: f64,
+    /// The caller's wait for a frame's result, ms: 95th percentile and longest.
+    p95_frame_wall_ms: f64,
+    max_frame_wall_ms: f64,
     /// Mean wall time of the detector alone on each full frame, timed interleaved, ms.
     detector_ms_per_frame: f64,
     /// `ms_per_frame / detector_ms_per_frame`.
@@ -224,7 +233,7 @@ impl TrackingCostReport {
         let r = &self.runs;
         format!(
             "{}schedule {}: {:.1} ms per frame against {:.1} ms for the detector alone: cost_ratio {:.3} (depth {:.1} ms per frame, {:.2}× the detector)\n\
-             runs over {} frames: depth {}, detector on the full frame {}, on crops {}, none {} ({} picture jumps)\n",
+             runs over {} frames: depth {}{}, detector on the full frame {}, on crops {}, none {} ({} picture jumps); a frame's result took {:.1} ms at the 95th percentile, {:.1} ms at most\n",
             self.accuracy.table(),
             self.schedule,
             self.ms_per_frame,
@@ -234,10 +243,13 @@ impl TrackingCostReport {
             self.depth_ratio,
             r.frames,
             r.depth,
+            if self.depth_beside { " (on its own thread)" } else { "" },
             r.detect_full,
             r.detect_roi,
             r.detect_none,
             r.jumps,
+            self.p95_frame_wall_ms,
+            self.max_frame_wall_ms,
         )
     }
 }

@@ -18,7 +18,7 @@ use clap::Args;
 use darf_core::sink::{FailedFrame, FrameSink, ImageDirSink, JsonlSink, McapSink};
 use darf_core::output::DetectPass;
 use darf_core::schedule::{ScheduleMode, Scheduler};
-use darf_core::{DepthStage, DetectStage, FrameDepth, FrameOptions, FrameOutput, FrameResult, Pipeline};
+use darf_core::{DepthStage, DetectStage, FrameDepth, FrameOptions, FrameOutput, FrameResult, Pipeline, ScheduledDepth, StreamPipeline};
 use image::RgbImage;
 use indicatif::ProgressStyle;
 use tracing_indicatif::span_ext::IndicatifSpanExt;
@@ -77,6 +77,12 @@ pub struct RunArgs {
     #[arg(long)]
     pub serial: bool,
 
+    /// On video under the adaptive schedule, run the depth net on its own thread beside the
+    /// frames (`schedule.depth_async`): no frame waits for a depth pass, and each map comes in
+    /// a frame or so after its picture.
+    #[arg(long, conflicts_with = "serial")]
+    pub depth_async: bool,
+
     /// No progress bar or per-frame lines on standard error.
     #[arg(long, short)]
     pub quiet: bool,
@@ -129,7 +135,9 @@ pub fn run(args: RunArgs) -> Result<ExitCode> {
     // Depth and detection on two threads (still images, or depth on every frame) run at the
     // same time: half the cores each, rather than two thread pools contending for every core.
     let split = !args.serial && scheduled.is_none_or(|m| m == ScheduleMode::EveryFrame);
-    if split && config.runtime.intra_threads == 0 {
+    config.schedule.depth_async = !args.serial && (args.depth_async || config.schedule.depth_async);
+    let beside = scheduled == Some(ScheduleMode::Adaptive) && config.schedule.depth_async;
+    if (split || beside) && config.runtime.intra_threads == 0 {
         let cores = thread::available_parallelism().map_or(2, |n| n.get());
         config.runtime.intra_threads = (cores / 2).max(1);
     }
@@ -137,6 +145,11 @@ pub fn run(args: RunArgs) -> Result<ExitCode> {
     let mut sinks = open_sinks(&args, &info, config.tracker.ttc_warning_s)?;
     let frame_s = 1.0 / info.fps.unwrap_or(1.0);
     let schedule = scheduled.map(|_| Schedule { scheduler: pipeline.scheduler(), frame_s });
+    // Under an adaptive schedule, depth may run on its own thread (never in a serial run).
+    let runner = match (&schedule, split) {
+        (Some(s), false) => Runner::Stream(StreamPipeline::new(pipeline), s.frame_s),
+        _ => Runner::Frames(pipeline, schedule),
+    };
 
     let expected = info.frames.map(|n| selection.count(n));
     let progress = Progress::new(&args, &info, expected);
@@ -168,15 +181,14 @@ pub fn run(args: RunArgs) -> Result<ExitCode> {
     };
 
     let broke_off = if args.serial {
-        run_serial(items, pipeline, schedule, &mut write)
+        run_serial(items, runner, &mut write)
     } else {
         // The reader is not Send (FFmpeg contexts): reopen it on its own thread.
         drop(items);
         let reader = Reader { input: &input, selection, timeout, stop: stop.clone() };
-        if split {
-            run_staged(reader, pipeline, schedule, &mut write)
-        } else {
-            run_scheduled(reader, pipeline, schedule, &mut write)
+        match runner {
+            Runner::Frames(pipeline, schedule) if split => run_staged(reader, pipeline, schedule, &mut write),
+            runner => run_scheduled(reader, runner, &mut write),
         }
     };
     let finish_errors: Vec<String> = sinks.iter_mut().filter_map(|s| s.finish().err()).map(|e| e.to_string()).collect();
@@ -245,8 +257,20 @@ struct Schedule {
 
 impl Schedule {
     fn time_of(&self, index: u64, timestamp_ms: Option<f64>) -> f64 {
-        timestamp_ms.map_or(index as f64 * self.frame_s, |ms| ms / 1e3)
+        time_of(index, timestamp_ms, self.frame_s)
     }
+}
+
+/// A frame's time, s: its timestamp, or its index times the frame interval `frame_s`.
+fn time_of(index: u64, timestamp_ms: Option<f64>, frame_s: f64) -> f64 {
+    timestamp_ms.map_or(index as f64 * frame_s, |ms| ms / 1e3)
+}
+
+/// What runs the frames on one thread: the pipeline (still images, or a video scheduled every
+/// frame) or a stream pipeline under an adaptive schedule, with its frame interval.
+enum Runner {
+    Frames(Pipeline, Option<Schedule>),
+    Stream(StreamPipeline, f64),
 }
 
 /// Where frames are read from, reopened on the reader's own thread.
@@ -277,7 +301,7 @@ fn detect_step(detect: &mut DetectStage, schedule: Option<&mut Schedule>, next: 
                 Some(s) => {
                     // Every frame has its depth here (every-frame schedule).
                     let t = s.time_of(index, timestamp_ms);
-                    detect.run_scheduled(&image, Some(depth), index, t, &source, &options, &mut s.scheduler)
+                    detect.run_scheduled(&image, ScheduledDepth::Own(depth), index, t, &source, &options, &mut s.scheduler)
                 }
                 None => detect.run(&image, depth, index, &source, &options),
             };
@@ -288,16 +312,19 @@ fn detect_step(detect: &mut DetectStage, schedule: Option<&mut Schedule>, next: 
 }
 
 /// One item through both networks under the video's schedule, or as a still image.
-fn infer_step(pipeline: &mut Pipeline, schedule: Option<&mut Schedule>, item: Item, decode_ms: f64) -> Done {
+fn infer_step(runner: &mut Runner, item: Item, decode_ms: f64) -> Done {
     match item {
         Item::Frame { index, timestamp_ms, source, image } => {
             let options = FrameOptions::default();
-            let outcome = match schedule {
-                Some(s) => {
+            let outcome = match runner {
+                Runner::Frames(pipeline, Some(s)) => {
                     let t = s.time_of(index, timestamp_ms);
                     pipeline.process_scheduled(&image, index, t, &source, &options, &mut s.scheduler)
                 }
-                None => pipeline.process_with(&image, index, &source, &options),
+                Runner::Frames(pipeline, None) => pipeline.process_with(&image, index, &source, &options),
+                Runner::Stream(stream, frame_s) => {
+                    stream.process(&image, index, time_of(index, timestamp_ms, *frame_s), &source, &options)
+                }
             };
             finish(outcome, index, timestamp_ms, source, image, decode_ms)
         }
@@ -322,18 +349,13 @@ fn finish(
     Done { index, timestamp_ms, source, decode_ms, outcome }
 }
 
-fn run_serial(
-    items: source::Items,
-    mut pipeline: Pipeline,
-    mut schedule: Option<Schedule>,
-    write: &mut dyn FnMut(Done) -> Result<()>,
-) -> Result<()> {
+fn run_serial(items: source::Items, mut runner: Runner, write: &mut dyn FnMut(Done) -> Result<()>) -> Result<()> {
     let mut items = items;
     loop {
         let t = Instant::now();
         let Some(item) = items.next() else { return Ok(()) };
         let decode_ms = t.elapsed().as_secs_f64() * 1e3;
-        write(infer_step(&mut pipeline, schedule.as_mut(), item?, decode_ms))?;
+        write(infer_step(&mut runner, item?, decode_ms))?;
     }
 }
 
@@ -377,21 +399,16 @@ fn run_staged(
     })
 }
 
-/// Reading, inference under the schedule (which decides when depth runs) and outputs on
-/// three threads.
-fn run_scheduled(
-    reader: Reader<'_>,
-    mut pipeline: Pipeline,
-    mut schedule: Option<Schedule>,
-    write: &mut dyn FnMut(Done) -> Result<()>,
-) -> Result<()> {
+/// Reading, inference under the schedule (which decides when depth runs, and may run it on a
+/// thread of its own) and outputs on three threads.
+fn run_scheduled(reader: Reader<'_>, mut runner: Runner, write: &mut dyn FnMut(Done) -> Result<()>) -> Result<()> {
     let (to_infer, from_reader) = sync_channel::<(Item, f64)>(QUEUE);
     let (to_output, from_infer) = sync_channel::<Done>(QUEUE);
     thread::scope(|scope| {
         let reader = scope.spawn(move || read_stage(reader, to_infer));
         scope.spawn(move || {
             for (item, decode_ms) in from_reader {
-                let done = infer_step(&mut pipeline, schedule.as_mut(), item, decode_ms);
+                let done = infer_step(&mut runner, item, decode_ms);
                 if to_output.send(done).is_err() {
                     break;
                 }

@@ -185,3 +185,58 @@ fn eval_and_bench_report_the_cost_ratio() {
     assert!((g("cost_ratio") - g("scheduled_ms_per_frame") / g("detector_ms_per_frame")).abs() < 1e-9, "{b}");
     assert_eq!(b["schedule"], "adaptive");
 }
+
+#[test]
+fn depth_beside_the_frames_comes_in_a_frame_later_and_keeps_every_frame() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("out.jsonl");
+    let video = kitti_video();
+    let out = darf(&[video.to_str().unwrap(), "--depth-async", "--jsonl", path.to_str().unwrap(), "-q"]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let frames = jsonl(&path);
+    let serial = run(&video, &[]);
+    assert_eq!(frames.len(), 154, "one result per frame");
+    for (i, f) in frames.iter().enumerate() {
+        assert_eq!(f["frame"], i as u64, "results in order");
+    }
+    // The first frame sends its picture off; its map comes in on a later frame, the next one
+    // where a pass takes less than the 100 ms between frames (tests running side by side on
+    // two cores can slow a pass past that), and so does every other map.
+    assert_eq!(ran(&frames[0]), (false, "full".to_owned()), "{}", frames[0]["ran"]);
+    let arrivals: Vec<(u64, u64)> = frames
+        .iter()
+        .filter(|f| ran(f).0)
+        .map(|f| (f["frame"].as_u64().unwrap(), f["ran"]["depth_frame"].as_u64().expect("a map of an earlier frame")))
+        .collect();
+    assert_eq!(arrivals[0].1, 0, "{arrivals:?}");
+    assert!(arrivals.iter().all(|(j, k)| k < j && j - k <= 5), "{arrivals:?}");
+    let next = arrivals.iter().filter(|(j, k)| j - k == 1).count();
+    eprintln!("{next} of {} maps came in on the next frame", arrivals.len());
+    // As many passes as inline, to within the early ones.
+    let inline = serial.iter().filter(|f| ran(f).0).count();
+    assert!(arrivals.len().abs_diff(inline) <= 3, "{} maps came in against {inline} inline passes", arrivals.len());
+    assert!(serial.iter().all(|f| f["ran"].get("depth_frame").is_none()), "inline maps are the frame's own");
+
+    // The maps range the tracks: confirmed detections have distances from early on.
+    let tracked: Vec<&Value> = frames[10..]
+        .iter()
+        .flat_map(|f| f["detections"].as_array().unwrap())
+        .filter(|d| d["track_id"].is_u64() && d["predicted"] == false)
+        .collect();
+    let ranged = tracked.iter().filter(|d| d["distance_m"].is_f64()).count();
+    assert!(ranged * 10 >= tracked.len() * 9, "{ranged} of {} tracked detections with a distance", tracked.len());
+    // Distances agree with the inline run's where both tracked the same box.
+    let mut rel = Vec::new();
+    for (a, b) in frames.iter().zip(&serial) {
+        for d in a["detections"].as_array().unwrap().iter().filter(|d| d["distance_m"].is_f64()) {
+            if let Some(e) = b["detections"].as_array().unwrap().iter().find(|e| e["distance_m"].is_f64() && iou(&d["bbox"], &e["bbox"]) > 0.8) {
+                let (x, y) = (d["distance_m"].as_f64().unwrap(), e["distance_m"].as_f64().unwrap());
+                rel.push((x / y - 1.0).abs());
+            }
+        }
+    }
+    rel.sort_by(f64::total_cmp);
+    let median = rel[rel.len() / 2];
+    eprintln!("depth beside: {} maps, median distance difference to inline {:.1} % over {} boxes", arrivals.len(), median * 100.0, rel.len());
+    assert!(rel.len() > 300 && median < 0.05, "median {median} over {}", rel.len());
+}

@@ -22,7 +22,8 @@ use crate::pipeline::Pipeline;
 use crate::ranging::{ObjectStatistic, Ranger, RangingConfig, RangingMethod};
 use crate::pipeline::FrameOptions;
 use crate::roi::detect_full;
-use crate::schedule::{ScheduleCounts, Scheduler};
+use crate::schedule::ScheduleCounts;
+use crate::stream::StreamPipeline;
 
 /// Error statistics of one method over a set of objects; `None` where the set is empty.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -249,27 +250,31 @@ pub fn evaluate_kitti(
 pub struct TrackRun {
     /// One per frame given, in order.
     pub frames: Vec<TrackedFrame>,
-    /// Mean wall time of the whole pipeline per frame (every stage, tracking included), ms.
+    /// Mean compute time of the whole pipeline per frame (every stage, tracking included, each
+    /// depth pass once, whichever thread ran it), ms.
     pub ms_per_frame: f64,
     /// Mean wall time of the same detector alone on each full frame, timed right after the
     /// pipeline on the same frame, ms; `None` when not timed.
     pub detector_ms_per_frame: Option<f64>,
     /// The depth pass's mean cost per frame, ms (zero on frames without depth).
     pub depth_ms_per_frame: f64,
+    /// How long the caller waited for a frame's result, ms: the 95th percentile and the
+    /// longest (a depth pass inline holds up its frame).
+    pub p95_frame_wall_ms: f64,
+    pub max_frame_wall_ms: f64,
     /// What ran on how many frames.
     pub counts: ScheduleCounts,
 }
 
-/// Runs a sequence's frames, `(index, timestamp_ms, image)` in order, through the pipeline under
-/// `schedule` (which tracks them), for [`crate::mot::evaluate_tracking`] (`source` names them in
+/// Runs a sequence's frames, `(index, timestamp_ms, image)` in order, through `stream` (which
+/// schedules and tracks them), for [`crate::mot::evaluate_tracking`] (`source` names them in
 /// errors): one [`TrackedFrame`] per frame given (its tracked detections only, at the frame's own
 /// timestamp), in the same order. With `time_detector`, the full-frame detector alone is timed on
 /// every frame too, interleaved, for the cost ratio. `progress` sees each frame's result. A frame
 /// left out (one that could not be decoded) is simply a longer step for the tracker and a frame
 /// the evaluation does not score.
 pub fn track_frames(
-    pipeline: &mut Pipeline,
-    schedule: &mut Scheduler,
+    stream: &mut StreamPipeline,
     source: &str,
     frames: impl IntoIterator<Item = (u64, f64, RgbImage)>,
     time_detector: bool,
@@ -277,18 +282,20 @@ pub fn track_frames(
 ) -> Result<TrackRun> {
     let mut out = Vec::new();
     let (mut pipeline_ms, mut detector_ms, mut depth_ms) = (0.0, 0.0, 0.0);
-    let thresholds = pipeline.config().detector.thresholds();
-    let imgsz = pipeline.config().detector.imgsz;
+    let mut wall = Vec::new();
+    let thresholds = stream.config().detector.thresholds();
+    let imgsz = stream.config().detector.imgsz;
     let options = FrameOptions::default();
     for (index, timestamp_ms, image) in frames {
         let t = timestamp_ms / 1e3;
         let start = Instant::now();
-        let mut output = pipeline.process_scheduled(&image, index, t, source, &options, schedule)?;
-        pipeline_ms += start.elapsed().as_secs_f64() * 1e3;
+        let mut output = stream.process(&image, index, t, source, &options)?;
+        wall.push(start.elapsed().as_secs_f64() * 1e3);
+        pipeline_ms += output.result.timings_ms.total;
         depth_ms += output.result.timings_ms.depth;
         if time_detector {
             let start = Instant::now();
-            detect_full(pipeline.detector(), &image, imgsz, &thresholds)?;
+            detect_full(stream.detector(), &image, imgsz, &thresholds)?;
             detector_ms += start.elapsed().as_secs_f64() * 1e3;
         }
         output.result.timestamp_ms = Some(timestamp_ms);
@@ -296,12 +303,16 @@ pub fn track_frames(
         out.push(TrackedFrame::from_result(&output.result, t));
     }
     let n = out.len().max(1) as f64;
+    wall.sort_by(f64::total_cmp);
+    let p95 = wall.get(((wall.len() as f64 * 0.95) as usize).min(wall.len().saturating_sub(1))).copied().unwrap_or(0.0);
     Ok(TrackRun {
         frames: out,
         ms_per_frame: pipeline_ms / n,
         detector_ms_per_frame: time_detector.then_some(detector_ms / n),
         depth_ms_per_frame: depth_ms / n,
-        counts: schedule.counts(),
+        p95_frame_wall_ms: p95,
+        max_frame_wall_ms: wall.last().copied().unwrap_or(0.0),
+        counts: stream.scheduler().counts(),
     })
 }
 

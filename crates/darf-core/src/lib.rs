@@ -46,6 +46,7 @@ pub mod roi;
 pub mod runtime;
 pub mod schedule;
 pub mod sink;
+pub mod stream;
 pub mod track;
 #[cfg(feature = "video")]
 pub mod video;
@@ -54,4 +55,5 @@ pub use config::Config;
 pub use error::{Error, Result};
 pub use geometry::BBox;
 pub use output::FrameResult;
-pub use pipeline::{DepthStage, DetectStage, FrameDepth, FrameOptions, FrameOutput, Pipeline};
+pub use pipeline::{DepthStage, DetectStage, FrameDepth, FrameOptions, FrameOutput, Pipeline, ScheduledDepth};
+pub use stream::StreamPipeline;

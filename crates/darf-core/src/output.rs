@@ -32,14 +32,18 @@ pub struct FrameResult {
 /// The passes a frame got.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 pub struct Ran {
-    /// The depth network ran on this frame; otherwise distances come from the tracks.
+    /// A depth map came in on this frame: its own, or one of `depth_frame`'s picture computed
+    /// beside the frames since; otherwise distances come from the tracks.
     pub depth: bool,
+    /// The earlier frame the map that came in is of; absent when it is this frame's own.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub depth_frame: Option<u64>,
     pub detect: DetectPass,
 }
 
 impl Default for Ran {
     fn default() -> Self {
-        Ran { depth: true, detect: DetectPass::Roi }
+        Ran { depth: true, depth_frame: None, detect: DetectPass::Roi }
     }
 }
 

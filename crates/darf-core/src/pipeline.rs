@@ -17,7 +17,7 @@ use crate::error::{Error, Result};
 use crate::output::{DetectPass, FrameResult, Ran, RangedDetection, RoiSummary, Timings};
 use crate::ranging::Ranger;
 use crate::roi::{detect_full, detect_in_crops, detect_in_roi, CropPricing};
-use crate::schedule::{DetectPlan, Scheduler};
+use crate::schedule::{DetectPlan, Scheduler, Sightings};
 
 /// Per-frame overrides of the configuration, for callers (like a server) that let each
 /// request choose.
@@ -43,6 +43,17 @@ pub struct FrameOutput {
 pub struct FrameDepth {
     pub depth: DepthMap,
     pub elapsed: Duration,
+}
+
+/// The depth a scheduled frame gets.
+pub enum ScheduledDepth {
+    /// None: distances come from the tracks.
+    None,
+    /// Its own, as [`Scheduler::wants_depth`] asked.
+    Own(FrameDepth),
+    /// The map of an earlier frame `frame` (whose detections the scheduler kept), computed
+    /// beside the frames since: it ranges that frame's tracks and becomes the latest map.
+    Earlier { frame: u64, depth: FrameDepth, sightings: Sightings },
 }
 
 /// Stage one: the depth network.
@@ -77,6 +88,10 @@ pub struct DetectStage {
 }
 
 impl DetectStage {
+    pub fn config(&self) -> &Config {
+        &self.config
+    }
+
     pub fn detector(&mut self) -> &mut dyn Detector {
         self.detector.as_mut()
     }
@@ -100,15 +115,15 @@ impl DetectStage {
         source: &str,
         options: &FrameOptions,
     ) -> Result<FrameOutput> {
-        self.run_frame(frame, Some(depth), index, source, options, None)
+        self.run_frame(frame, ScheduledDepth::Own(depth), index, source, options, None)
     }
 
-    /// Finishes one frame of a stream under its schedule: `depth` is the frame's own when
-    /// [`Scheduler::wants_depth`] asked for it, else `None`; `t` is the frame's time, seconds.
+    /// Finishes one frame of a stream under its schedule, with the depth it gets; `t` is the
+    /// frame's time, seconds.
     pub fn run_scheduled(
         &mut self,
         frame: &RgbImage,
-        depth: Option<FrameDepth>,
+        depth: ScheduledDepth,
         index: u64,
         t: f64,
         source: &str,
@@ -117,7 +132,7 @@ impl DetectStage {
     ) -> Result<FrameOutput> {
         let mut out = self.run_frame(frame, depth, index, source, options, Some((t, &mut *schedule)))?;
         let start = Instant::now();
-        schedule.finish(&mut out.result, t, &out.roi, self.detector.class_names());
+        schedule.finish(&mut out.result, t, &out.roi, self.detector.class_names(), self.ranger.camera());
         let track_ms = start.elapsed().as_secs_f64() * 1e3;
         out.result.timings_ms.ranging += track_ms;
         out.result.timings_ms.total += track_ms;
@@ -127,7 +142,7 @@ impl DetectStage {
     fn run_frame(
         &mut self,
         frame: &RgbImage,
-        depth: Option<FrameDepth>,
+        depth: ScheduledDepth,
         index: u64,
         source: &str,
         options: &FrameOptions,
@@ -142,9 +157,13 @@ impl DetectStage {
             thresholds.confidence = c;
         }
         check_not_empty(frame, source)?;
-        let t_depth = depth.as_ref().map_or(Duration::ZERO, |d| d.elapsed);
-        let fresh = match depth {
-            Some(FrameDepth { depth, .. }) => {
+        let (t_depth, arrived, earlier) = match depth {
+            ScheduledDepth::None => (Duration::ZERO, None, None),
+            ScheduledDepth::Own(d) => (d.elapsed, Some(d.depth), None),
+            ScheduledDepth::Earlier { frame, depth, sightings } => (depth.elapsed, Some(depth.depth), Some((frame, sightings))),
+        };
+        let arrived = match arrived {
+            Some(depth) => {
                 if (depth.width, depth.height) != frame.dimensions() {
                     return Err(Error::Image {
                         source_name: source.to_owned(),
@@ -155,8 +174,11 @@ impl DetectStage {
             }
             None => None,
         };
+        // Only the frame's own map ranges its detections.
+        let fresh = if earlier.is_none() { arrived.clone() } else { None };
+        let (earlier, sightings) = earlier.unzip();
         let start = Instant::now();
-        let darf_roi = match &fresh {
+        let darf_roi = match &arrived {
             Some(d) if use_darf => Some(self.filter.apply(d)),
             Some(_) => Some(Roi::full(frame.width(), frame.height())),
             None => None,
@@ -164,8 +186,11 @@ impl DetectStage {
         let imgsz = self.config.detector.imgsz;
         let (plan, latest) = match schedule {
             Some((t, schedule)) => {
-                if let (Some(d), Some(roi)) = (&fresh, &darf_roi) {
+                if let (Some(d), Some(roi)) = (&arrived, &darf_roi) {
                     schedule.set_depth(d.clone(), roi);
+                    if let Some(sightings) = &sightings {
+                        self.range_sightings(d, sightings, schedule);
+                    }
                 }
                 let pricing = CropPricing::new(self.detector.input_shape(), frame.width(), frame.height(), imgsz);
                 let plan = schedule.plan_detect(t, &pricing);
@@ -233,7 +258,7 @@ impl DetectStage {
             roi: RoiSummary { boxes: searched.boxes.clone(), fraction: searched.fraction },
             detections,
             ranging: info,
-            ran: Ran { depth: fresh.is_some(), detect: detect_pass },
+            ran: Ran { depth: arrived.is_some(), depth_frame: earlier, detect: detect_pass },
             timings_ms: Timings {
                 depth: ms(t_depth),
                 darf: ms(t_darf),
@@ -243,6 +268,22 @@ impl DetectStage {
             },
         };
         Ok(FrameOutput { result, depth: latest, roi: searched })
+    }
+}
+
+impl DetectStage {
+    /// Ranges what the scheduler saw on an earlier frame against that frame's depth, and gives
+    /// the tracks their distances then.
+    fn range_sightings(&self, depth: &DepthMap, sightings: &Sightings, schedule: &mut Scheduler) {
+        let objects: Vec<(&str, crate::geometry::BBox)> = sightings.objects.iter().map(|(c, b)| (c.as_str(), *b)).collect();
+        let ranging = self.ranger.range_frame(depth, &objects);
+        for track in &sightings.tracks {
+            let Some(range) = objects.iter().position(|(_, b)| *b == track.bbox).map(|i| &ranging.ranges[i]) else { continue };
+            if let Some(z) = range.distance_m {
+                let cut = crate::track::Cut::of(&track.bbox, depth.width, depth.height);
+                schedule.add_sighting_distance(track, z, range.centre_offset_m, cut);
+            }
+        }
     }
 }
 
@@ -343,7 +384,7 @@ impl Pipeline {
         options: &FrameOptions,
         schedule: &mut Scheduler,
     ) -> Result<FrameOutput> {
-        let depth = if schedule.wants_depth(t, frame) { Some(self.depth.run(frame, source)?) } else { None };
+        let depth = if schedule.wants_depth(t, frame) { ScheduledDepth::Own(self.depth.run(frame, source)?) } else { ScheduledDepth::None };
         self.detect.run_scheduled(frame, depth, index, t, source, options, schedule)
     }
 

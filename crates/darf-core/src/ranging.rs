@@ -316,6 +316,11 @@ impl Ranger {
         self.method
     }
 
+    /// The camera in use, if any.
+    pub fn camera(&self) -> Option<&Camera> {
+        self.camera.as_ref()
+    }
+
     /// Changes the camera (per-frame calibration, as KITTI has), resolving `auto` again.
     pub fn set_camera(&mut self, camera: Option<Camera>) -> Result<()> {
         self.method = Ranger::resolve(self.requested, camera.is_some(), self.kind)?;

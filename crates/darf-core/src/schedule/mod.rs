@@ -42,6 +42,7 @@ use serde::{Deserialize, Serialize};
 
 pub use change::ChangeDetector;
 
+use crate::camera::Camera;
 use crate::darf::regions::merge_by_cost;
 use crate::darf::Roi;
 use crate::depth::DepthMap;
@@ -49,7 +50,7 @@ use crate::error::{Error, Result};
 use crate::geometry::BBox;
 use crate::output::{DetectPass, FrameResult};
 use crate::roi::{Crop, CropPricing};
-use crate::track::{Tracker, TrackerConfig};
+use crate::track::{Cut, TrackSighting, Tracker, TrackerConfig};
 
 /// Cadences are met this much early, ms: frame timestamps jitter (a 10 fps video's steps are
 /// 99.99 or 100.01 ms), and a pass due "every 100 ms" must not skip frames for it.
@@ -127,6 +128,10 @@ pub struct ScheduleConfig {
     pub jump_ratio: f32,
     /// …and at least this many grey levels above it.
     pub jump_floor: f32,
+    /// The depth net runs on its own thread beside the frames ([`crate::stream`]), so that a
+    /// pass does not hold up the frames behind it; its map comes in a frame or so later, which
+    /// on KITTI 0000 costs 0.6 points of distance error (see the README).
+    pub depth_async: bool,
 }
 
 impl Default for ScheduleConfig {
@@ -147,6 +152,7 @@ impl Default for ScheduleConfig {
             unexplained_max_share: 0.1,
             jump_ratio: 8.0,
             jump_floor: 6.0,
+            depth_async: false,
         }
     }
 }
@@ -246,7 +252,30 @@ pub struct Scheduler {
     depth: Option<Arc<DepthMap>>,
     jump: bool,
     wants_depth: bool,
+    /// A depth pass computing beside the frames ([`depth_sent`](Self::depth_sent)).
+    late: Option<LateDepth>,
     counts: ScheduleCounts,
+}
+
+/// What a frame saw, for ranging against its depth map when that comes in later.
+#[derive(Debug, Clone, Default)]
+pub struct Sightings {
+    /// Every detection of the frame, by class name and box (ranged together, as ranging the
+    /// frame would: the road fit leaves them all out).
+    pub objects: Vec<(String, BBox)>,
+    /// The tracks it matched; each one's box is among `objects`.
+    pub tracks: Vec<TrackSighting>,
+}
+
+/// A depth pass of an earlier frame, on its way.
+#[derive(Debug, Clone)]
+struct LateDepth {
+    /// The frame's time, s.
+    t: f64,
+    /// What its frame saw, kept when it finished, to range against the map.
+    sightings: Option<Sightings>,
+    /// The picture jumped since: the map is of another scene.
+    stale: bool,
 }
 
 impl Scheduler {
@@ -268,6 +297,7 @@ impl Scheduler {
             depth: None,
             jump: false,
             wants_depth: false,
+            late: None,
             counts: ScheduleCounts::default(),
         }
     }
@@ -293,6 +323,12 @@ impl Scheduler {
             ScheduleMode::Adaptive => {
                 self.jump = self.change.update(frame).1;
                 self.counts.jumps += u64::from(self.jump);
+                if let Some(late) = &mut self.late {
+                    // One pass at a time; after a jump the one on its way is of another scene.
+                    late.stale |= self.jump;
+                    self.wants_depth |= self.jump;
+                    return false;
+                }
                 let early = (self.jump || self.wants_depth) && since(self.last_depth_s) >= self.config.early_depth_gap_ms;
                 // Time going backwards (a new clock) restarts the cadence.
                 let backwards = self.last_depth_s.is_some_and(|l| t < l);
@@ -304,6 +340,28 @@ impl Scheduler {
             self.wants_depth = false;
         }
         depth
+    }
+
+    /// The depth pass [`wants_depth`](Self::wants_depth) asked for at `t` runs beside the
+    /// frames: this frame's matched tracks are kept to range against its map, which comes in
+    /// on a later frame ([`ScheduledDepth::Earlier`](crate::pipeline::ScheduledDepth::Earlier)). No other
+    /// pass is asked for until it has come in ([`depth_arrived`](Self::depth_arrived)).
+    pub fn depth_sent(&mut self, t: f64) {
+        self.late = Some(LateDepth { t, sightings: None, stale: false });
+    }
+
+    /// The pass sent at `t` is in: the tracks its frame matched, to range against its map, or
+    /// `None` where the map is of no use (the picture jumped since, or the stream restarted).
+    pub fn depth_arrived(&mut self, t: f64) -> Option<Sightings> {
+        let late = self.late.take().filter(|l| l.t == t && !l.stale)?;
+        // The map ranges the tracks that asked for it; the next frames ask again if need be.
+        self.wants_depth = false;
+        Some(late.sightings.unwrap_or_default())
+    }
+
+    /// A distance ranged late for a sighting ([`Tracker::add_sighting_distance`]).
+    pub fn add_sighting_distance(&mut self, sighting: &TrackSighting, distance_m: f32, centre_offset_m: f32, cut: Cut) {
+        self.tracker.add_sighting_distance(sighting, distance_m, centre_offset_m, cut);
     }
 
     /// The latest depth map.
@@ -411,7 +469,7 @@ impl Scheduler {
     /// Last step: counts what ran (`result.ran`), tracks the frame's detections (searched where
     /// `searched` is) and appends the coasting tracks. A confirmed track still without a
     /// distance asks for an early depth pass.
-    pub fn finish(&mut self, result: &mut FrameResult, t: f64, searched: &Roi, class_names: &[String]) {
+    pub fn finish(&mut self, result: &mut FrameResult, t: f64, searched: &Roi, class_names: &[String], camera: Option<&Camera>) {
         let ran = result.ran;
         let c = &mut self.counts;
         c.frames += 1;
@@ -434,9 +492,14 @@ impl Scheduler {
                 full || searched.contains(cx, cy)
             },
             class_names,
+            camera,
         );
         if self.config.mode == ScheduleMode::Adaptive {
             self.wants_depth |= result.detections.iter().any(|d| d.track_id.is_some() && !d.predicted && d.distance_m.is_none());
+        }
+        if let Some(late) = self.late.as_mut().filter(|l| l.t == t && l.sightings.is_none()) {
+            let objects = result.detections.iter().filter(|d| !d.predicted).map(|d| (d.class.clone(), d.bbox)).collect();
+            late.sightings = Some(Sightings { objects, tracks: self.tracker.sightings() });
         }
     }
 
@@ -450,5 +513,6 @@ impl Scheduler {
         self.depth = None;
         self.jump = false;
         self.wants_depth = false;
+        self.late = None;
     }
 }

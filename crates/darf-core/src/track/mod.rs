@@ -20,7 +20,7 @@
 //!     let z = 20.0 - 2.0 * t as f32; // approaching at 2 m/s
 //!     let h = 1500.0 / z; // the box grows as 1 / Z
 //!     let bbox = BBox::new(600.0 - h, 300.0 - h / 2.0, 600.0 + h, 300.0 + h / 2.0);
-//!     let out = tracker.update(t, &[TrackInput { bbox, confidence: 0.9, class_id: 2, distance_m: Some(z), centre_offset_m: 0.0, cut: Default::default() }]);
+//!     let out = tracker.update(t, &[TrackInput { bbox, confidence: 0.9, class_id: 2, distance_m: Some(z), centre_offset_m: 0.0, cut: Default::default(), horizon: None }]);
 //!     // A track is reported once it has been seen `min_hits` (3) frames in a row.
 //!     assert_eq!(out[0].is_some(), frame >= 2);
 //!     if let Some(info) = out[0] {
@@ -47,6 +47,7 @@ mod range;
 
 use serde::{Deserialize, Serialize};
 
+use crate::camera::Camera;
 use crate::error::{Error, Result};
 use crate::geometry::BBox;
 use crate::output::{FrameResult, RangedDetection};
@@ -100,6 +101,10 @@ pub struct TrackerConfig {
     /// Sigma of a distance carried by the box's scale change (`Z_ref · h_ref / h`, on frames
     /// without depth), as a fraction of the distance: the smoothed box height's jitter.
     pub scale_sigma_rel: f32,
+    /// Sigma of the camera's pitch about its mean over a carry (up to a keyframe interval),
+    /// degrees: it moves the horizon, and so the distance a box's ground contact carries.
+    /// KITTI 0000's inertial unit gives 0.16° about the 8-frame running mean.
+    pub pitch_sigma_deg: f32,
     /// Least closing speed, m/s, for a time to collision where the distance is known.
     pub min_closing_speed_mps: f32,
     /// Least box growth `ḣ / h`, 1/s, for a time to collision from scale alone (0.01 reports
@@ -125,6 +130,7 @@ impl Default for TrackerConfig {
             range_accel_sigma: 2.0,
             range_gate_sigma: 3.0,
             scale_sigma_rel: 0.04,
+            pitch_sigma_deg: 0.2,
             min_closing_speed_mps: 0.1,
             min_expansion_rate: 0.01,
             ttc_warning_s: crate::sink::DEFAULT_TTC_WARNING_S,
@@ -176,6 +182,7 @@ impl TrackerConfig {
         for (name, v) in [
             ("min_closing_speed_mps", self.min_closing_speed_mps),
             ("min_expansion_rate", self.min_expansion_rate),
+            ("pitch_sigma_deg", self.pitch_sigma_deg),
             ("range_gate_sigma", self.range_gate_sigma),
         ] {
             if !(v.is_finite() && v >= 0.0) {
@@ -202,6 +209,19 @@ pub struct TrackInput {
     /// Which frame edges cut the box: a cut side does not follow the object's scale.
     #[serde(default)]
     pub cut: Cut,
+    /// The horizon above the box, where the camera's mounting is known: the box's ground
+    /// contact then carries its distance where its scale cannot (see `Track::scaled_distance`).
+    #[serde(default)]
+    pub horizon: Option<Horizon>,
+}
+
+/// The horizon's row above a box, for ranging by its ground contact.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Horizon {
+    /// Image row of the horizon at the box's centre column, pixels.
+    pub y: f32,
+    /// Its uncertainty from the camera's pitching, pixels (`fy · tan σ_pitch`).
+    pub sigma_px: f32,
 }
 
 /// Frame edges a box touches.
@@ -211,6 +231,9 @@ pub struct Cut {
     pub vertical: bool,
     /// The left or right edge: its width is not.
     pub horizontal: bool,
+    /// The bottom edge: its ground contact is out of view.
+    #[serde(default)]
+    pub bottom: bool,
 }
 
 impl Cut {
@@ -220,6 +243,7 @@ impl Cut {
         Cut {
             vertical: b.y1 <= EDGE_PX || b.y2 >= height as f32 - EDGE_PX,
             horizontal: b.x1 <= EDGE_PX || b.x2 >= width as f32 - EDGE_PX,
+            bottom: b.y2 >= height as f32 - EDGE_PX,
         }
     }
 }
@@ -292,6 +316,23 @@ pub struct TrackView {
     pub misses: u32,
 }
 
+/// A track as one frame saw it ([`Tracker::sightings`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TrackSighting {
+    /// The track, tentative or not.
+    key: u64,
+    pub class_id: usize,
+    /// The matched detection's box.
+    pub bbox: BBox,
+    /// The filter's (smoothed) box height and bottom row then, pixels.
+    pub height_px: f32,
+    pub bottom_y: f32,
+    /// The horizon above it, where known.
+    pub horizon: Option<Horizon>,
+    /// The frame's time, s.
+    pub t: f64,
+}
+
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum Status {
     /// Not yet `min_hits` frames in a row: no id, not reported, dropped at its first miss.
@@ -306,6 +347,8 @@ enum Status {
 struct Track {
     /// 0 while tentative.
     id: u64,
+    /// Unique from birth, tentative or not: names the track in a [`TrackSighting`].
+    key: u64,
     class_id: usize,
     status: Status,
     kf: BoxFilter,
@@ -323,17 +366,53 @@ struct Track {
     /// [`SIZE_READINGS`], each `None` where a frame edge cut that side: their median carries
     /// the distance over frames without one, as `K / h + centre offset` (by the width where
     /// the frame's top or bottom cuts the box).
-    sizes: std::collections::VecDeque<(Option<f64>, Option<f64>)>,
+    sizes: std::collections::VecDeque<SizeReading>,
     /// The centre offset of the latest measured distance, m.
     offset_m: f64,
     /// Not looked for this frame: neither hit nor missed.
     coasting: bool,
+    /// The latest matched detection's box.
+    last_box: BBox,
+    /// The latest matched detection's horizon.
+    last_horizon: Option<Horizon>,
+}
+
+/// What one measured distance says of the object, each `None` where the frame cut that side:
+/// its size constants `K = Z_surface · h` and `Z_surface · w`, and its ground constant
+/// `G = Z_surface · (y_bottom − y_horizon)` (on a flat road, `fy · H_camera`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct SizeReading {
+    height: Option<f64>,
+    width: Option<f64>,
+    ground: Option<f64>,
+}
+
+/// A box bottom this close to the horizon (in its sigmas) carries nothing by its contact.
+const MIN_BELOW_HORIZON_SIGMAS: f32 = 3.0;
+
+/// How far below its horizon the bottom row `bottom_y` of `det`'s box is, px; `None` without a
+/// horizon, where the frame's bottom cuts the box, or too near the horizon to say much.
+fn below_horizon(det: &TrackInput, bottom_y: f32) -> Option<f32> {
+    let horizon = det.horizon.filter(|_| !det.cut.bottom)?;
+    let below = bottom_y - horizon.y;
+    (below.is_finite() && below > MIN_BELOW_HORIZON_SIGMAS * horizon.sigma_px.max(1.0)).then_some(below)
+}
+
+/// The median of `values` (the mean of the middle two for an even count); `None` when empty.
+fn median(mut values: Vec<f64>) -> Option<f64> {
+    if values.is_empty() {
+        return None;
+    }
+    values.sort_by(f64::total_cmp);
+    let mid = values.len() / 2;
+    Some(if values.len() % 2 == 1 { values[mid] } else { 0.5 * (values[mid - 1] + values[mid]) })
 }
 
 impl Track {
-    fn new(det: &TrackInput, config: &TrackerConfig) -> Option<Self> {
+    fn new(det: &TrackInput, key: u64, config: &TrackerConfig) -> Option<Self> {
         let mut track = Track {
             id: 0,
+            key,
             class_id: det.class_id,
             status: Status::Tentative,
             kf: BoxFilter::new(&det.bbox)?,
@@ -345,19 +424,27 @@ impl Track {
             sizes: std::collections::VecDeque::with_capacity(SIZE_READINGS),
             offset_m: 0.0,
             coasting: false,
+            last_box: det.bbox,
+            last_horizon: det.horizon,
         };
-        track.add_size(det);
+        let filtered = track.kf.bbox();
+        track.add_size(det, filtered.height(), filtered.y2);
         Some(track)
     }
 
-    /// Takes a measured distance into the size constant, at the filter's (smoothed) height.
-    fn add_size(&mut self, det: &TrackInput) {
+    /// Takes a measured distance into the size and ground constants, at the filter's (smoothed)
+    /// box `height` and bottom `bottom_y`, and the detection's width.
+    fn add_size(&mut self, det: &TrackInput, height: f32, bottom_y: f32) {
         let Some(z) = det.distance_m.filter(|z| z.is_finite() && *z > 0.0) else { return };
         let offset = f64::from(det.centre_offset_m).max(0.0);
         let surface = f64::from(z) - offset;
         let k = |side: f32, cut: bool| Some(surface * f64::from(side)).filter(|k| !cut && *k > 0.0 && k.is_finite());
-        let reading = (k(self.kf.bbox().height(), det.cut.vertical), k(det.bbox.width(), det.cut.horizontal));
-        if surface > 0.0 && (reading.0.is_some() || reading.1.is_some()) {
+        let reading = SizeReading {
+            height: k(height, det.cut.vertical),
+            width: k(det.bbox.width(), det.cut.horizontal),
+            ground: below_horizon(det, bottom_y).and_then(|b| k(b, false)),
+        };
+        if surface > 0.0 && (reading.height.is_some() || reading.width.is_some() || reading.ground.is_some()) {
             if self.sizes.len() == SIZE_READINGS {
                 self.sizes.pop_front();
             }
@@ -366,26 +453,37 @@ impl Track {
         }
     }
 
-    /// The distance the box's scale carries, and its relative sigma: the box's jitter and the
-    /// size constant's error, which shrinks with the readings behind it.
+    /// The distance the box carries, and its relative sigma: the box's jitter and the size
+    /// constant's error, which shrinks with the readings behind it.
+    ///
+    /// By the box's scale, `K / h`, or by its width where the frame's top or bottom cuts it.
+    /// Where both are cut, by its ground contact, `G / (y_bottom − y_horizon)`, which errs more:
+    /// on KITTI 0000's labelled boxes, carried up to 8 frames, the scale errs by 0.34 % (median)
+    /// and the ground contact by 1.65 % (the road is not flat, the camera pitches), and fused
+    /// at the weights its error model gives it raised the smoothed distances' error from 4.4 to
+    /// 5.4 %.
     fn scaled_distance(&self, det: &TrackInput, config: &TrackerConfig) -> Option<(f32, f32)> {
+        let filtered = self.kf.bbox();
+        let constant = |pick: fn(&SizeReading) -> Option<f64>| median(self.sizes.iter().filter_map(pick).collect());
         // The (smoothed) height follows the scale unless the frame's top or bottom cuts the
         // box; then the detection's own width (the filter's aspect ratio adapts too slowly).
-        let (side, of) = match (det.cut.vertical, det.cut.horizontal) {
-            (false, _) => (self.kf.bbox().height(), 0),
-            (true, false) => (det.bbox.width(), 1),
-            (true, true) => return None,
+        let by_scale = match (det.cut.vertical, det.cut.horizontal) {
+            (false, _) => constant(|r| r.height).map(|k| (k / f64::from(filtered.height()), config.scale_sigma_rel)),
+            (true, false) => constant(|r| r.width).map(|k| (k / f64::from(det.bbox.width()), config.scale_sigma_rel)),
+            (true, true) => None,
         };
-        let mut k: Vec<f64> = self.sizes.iter().filter_map(|r| if of == 0 { r.0 } else { r.1 }).collect();
-        if k.is_empty() {
-            return None;
-        }
-        k.sort_by(f64::total_cmp);
-        let mid = k.len() / 2;
-        let k = if k.len() % 2 == 1 { k[mid] } else { 0.5 * (k[mid - 1] + k[mid]) };
-        let z = (k / f64::from(side) + self.offset_m) as f32;
+        let by_ground = || {
+            let below = below_horizon(det, filtered.y2)?;
+            let g = constant(|r| r.ground)?;
+            let horizon_sigma = det.horizon.map_or(0.0, |h| h.sigma_px);
+            // One edge's jitter: the height's is two edges'.
+            let edge_sigma = config.scale_sigma_rel * filtered.height() / std::f32::consts::SQRT_2;
+            Some((g / f64::from(below), edge_sigma.hypot(horizon_sigma) / below))
+        };
+        let (z, jitter) = by_scale.or_else(by_ground)?;
+        let z = (z + self.offset_m) as f32;
         let n = self.sizes.len() as f32;
-        let sigma = (config.scale_sigma_rel.powi(2) + config.range_sigma_rel.powi(2) / n).sqrt();
+        let sigma = (jitter.powi(2) + config.range_sigma_rel.powi(2) / n).sqrt();
         (z.is_finite() && z > 0.0).then_some((z, sigma))
     }
 
@@ -418,8 +516,11 @@ impl Track {
             }
         }
         if measured.is_some() {
-            self.add_size(det);
+            let filtered = self.kf.bbox();
+            self.add_size(det, filtered.height(), filtered.y2);
         }
+        self.last_box = det.bbox;
+        self.last_horizon = det.horizon;
         let scaled = scaled.map(|(z, _)| z);
         self.confidence = det.confidence;
         self.coasting = false;
@@ -502,6 +603,7 @@ pub struct Tracker {
     config: TrackerConfig,
     tracks: Vec<Track>,
     next_id: u64,
+    next_key: u64,
     last_timestamp: Option<f64>,
 }
 
@@ -509,7 +611,7 @@ impl Tracker {
     /// A tracker with no tracks. It takes the configuration as given: check it with
     /// [`TrackerConfig::validate`] first.
     pub fn new(config: TrackerConfig) -> Self {
-        Tracker { config, tracks: Vec::new(), next_id: 1, last_timestamp: None }
+        Tracker { config, tracks: Vec::new(), next_id: 1, next_key: 1, last_timestamp: None }
     }
 
     pub fn config(&self) -> &TrackerConfig {
@@ -536,7 +638,7 @@ impl Tracker {
         searched: impl Fn(&BBox) -> bool,
     ) -> (Vec<Option<TrackInfo>>, Vec<CoastingTrack>) {
         let dt = self.step(timestamp_s);
-        let Tracker { config, tracks, next_id, .. } = self;
+        let Tracker { config, tracks, next_id, next_key, .. } = self;
         for track in tracks.iter_mut() {
             track.predict(dt, config);
         }
@@ -604,7 +706,8 @@ impl Tracker {
         }
         for &d in &high {
             if det_track[d].is_none() && detections[d].confidence >= config.new_track_confidence {
-                if let Some(track) = Track::new(&detections[d], config) {
+                if let Some(track) = Track::new(&detections[d], *next_key, config) {
+                    *next_key += 1;
                     det_track[d] = Some(tracks.len());
                     tracks.push(track);
                 }
@@ -658,25 +761,73 @@ impl Tracker {
             .collect()
     }
 
+    /// The tracks the latest frame matched, as they were seen, for ranging them later against
+    /// that frame's depth ([`add_sighting_distance`](Self::add_sighting_distance)).
+    pub fn sightings(&self) -> Vec<TrackSighting> {
+        self.tracks
+            .iter()
+            .filter(|t| t.since_update == 0.0 && !t.coasting)
+            .map(|t| TrackSighting {
+                key: t.key,
+                class_id: t.class_id,
+                bbox: t.last_box,
+                height_px: t.kf.bbox().height(),
+                bottom_y: t.kf.bbox().y2,
+                horizon: t.last_horizon,
+                t: self.last_timestamp.unwrap_or(f64::NAN),
+            })
+            .collect()
+    }
+
+    /// A distance measured late, on the frame of `sighting` (a depth map that came in after
+    /// it): the range filter takes it at its own time, and it joins the track's size constant,
+    /// which carries it to the frames since. A track that has died since is skipped.
+    pub fn add_sighting_distance(&mut self, sighting: &TrackSighting, distance_m: f32, centre_offset_m: f32, cut: Cut) {
+        let ago = self.last_timestamp.map_or(0.0, |now| now - sighting.t);
+        let config = &self.config;
+        if let Some(track) = self.tracks.iter_mut().find(|t| t.key == sighting.key) {
+            match &mut track.range {
+                Some(range) => range.update_ago(distance_m, config.range_sigma_rel, config.range_gate_sigma, ago),
+                None => track.range = RangeFilter::new(distance_m, config.range_sigma_rel),
+            }
+            let det = TrackInput {
+                bbox: sighting.bbox,
+                confidence: track.confidence,
+                class_id: sighting.class_id,
+                distance_m: Some(distance_m),
+                centre_offset_m,
+                cut,
+                horizon: sighting.horizon,
+            };
+            track.add_size(&det, sighting.height_px, sighting.bottom_y);
+        }
+    }
+
     /// Tracks one frame's result in place, at its `timestamp_ms` (or `fallback_s` without one):
     /// each detection keeps its per-frame distance as `distance_raw_m`, and a tracked one gets
     /// its id, the smoothed `distance_m`, closing speed and time to collision.
     pub fn track_result(&mut self, result: &mut FrameResult, fallback_s: f64) {
-        self.track_result_searched(result, fallback_s, |_| true, &[]);
+        self.track_result_searched(result, fallback_s, |_| true, &[], None);
     }
 
     /// [`track_result`](Self::track_result) for a frame the detector saw only where `searched`
     /// says: a detection without a distance gets the one its track's scale change carries, and
     /// each confirmed track that was not looked for is appended from its prediction
-    /// (`predicted: true`), its class named from `class_names`.
+    /// (`predicted: true`), its class named from `class_names`. With the `camera`, a box's
+    /// ground contact carries its distance where its scale cannot.
     pub fn track_result_searched(
         &mut self,
         result: &mut FrameResult,
         fallback_s: f64,
         searched: impl Fn(&BBox) -> bool,
         class_names: &[String],
+        camera: Option<&Camera>,
     ) {
         let t = result.timestamp_ms.map_or(fallback_s, |ms| ms / 1e3);
+        let pitch_sigma = f64::from(self.config.pitch_sigma_deg).to_radians();
+        let horizon = |b: &BBox| {
+            camera.map(|c| Horizon { y: c.horizon_y(f64::from(b.centre().0)) as f32, sigma_px: (c.fy * pitch_sigma.tan()) as f32 })
+        };
         let inputs: Vec<TrackInput> = result
             .detections
             .iter()
@@ -687,6 +838,7 @@ impl Tracker {
                 distance_m: d.distance_raw_m,
                 centre_offset_m: d.centre_offset_m,
                 cut: Cut::of(&d.bbox, result.width, result.height),
+                horizon: horizon(&d.bbox),
             })
             .collect();
         let (infos, coasting) = self.update_searched(t, &inputs, searched);
@@ -771,6 +923,7 @@ mod tests {
             distance_m,
             centre_offset_m: 0.0,
             cut: Cut::default(),
+            horizon: None,
         }
     }
 
@@ -841,7 +994,7 @@ mod tests {
             let mut det = ahead(z, k % 8 == 0);
             if k >= 32 {
                 det.bbox.y2 -= 0.3 * det.bbox.height();
-                det.cut = Cut { vertical: true, horizontal: false };
+                det.cut = Cut { vertical: true, horizontal: false, bottom: true };
             }
             let info = tracker.update(t, &[det])[0];
             if k >= 2 && k % 8 != 0 {
@@ -854,6 +1007,76 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn the_ground_contact_carries_a_box_cut_at_the_top_and_side() {
+        // A truck close on the right: the frame's top and right edges cut its box, so neither
+        // its height nor its width follows its scale; its bottom row below the horizon does
+        // (on a flat road `y_bottom − y_horizon = fy·H / Z`).
+        const FY: f32 = 720.0;
+        const HORIZON_Y: f32 = 180.0;
+        let mut tracker = Tracker::new(TrackerConfig::default());
+        let horizon = Horizon { y: HORIZON_Y, sigma_px: 2.5 };
+        for k in 0..24 {
+            let t = k as f64 / FPS;
+            let z = 14.0 - 3.0 * t as f32;
+            let bottom = HORIZON_Y + FY * 1.65 / z;
+            let det = TrackInput {
+                bbox: BBox::new(900.0, 0.0, 1280.0, bottom),
+                confidence: 0.9,
+                class_id: 7,
+                distance_m: (k % 8 == 0).then_some(z),
+                centre_offset_m: 0.0,
+                cut: Cut { vertical: true, horizontal: true, bottom: false },
+                horizon: Some(horizon),
+            };
+            let info = tracker.update(t, &[det])[0];
+            if k >= 3 && k % 8 != 0 {
+                let scaled = info.and_then(|i| i.scaled_distance_m).expect("a distance from the ground contact");
+                assert!((scaled / z - 1.0).abs() < 0.03, "frame {k}: {scaled} vs {z}");
+            }
+        }
+        // Without a horizon nothing carries it.
+        let mut tracker = Tracker::new(TrackerConfig::default());
+        let cut = Cut { vertical: true, horizontal: true, bottom: false };
+        for k in 0..4 {
+            let det = TrackInput { horizon: None, cut, ..ahead(10.0, k == 0) };
+            let info = tracker.update(k as f64 / FPS, &[det])[0];
+            assert!(info.is_none_or(|i| i.scaled_distance_m.is_none()), "{info:?}");
+        }
+    }
+
+    #[test]
+    fn a_distance_that_comes_in_late_ranges_the_track_it_saw() {
+        // Ranged only through a sighting: the distance of frame 3 comes in at frame 4.
+        let mut tracker = Tracker::new(TrackerConfig::default());
+        let z_at = |k: usize| 20.0 - 0.5 * k as f32;
+        let mut sighting = None;
+        for k in 0..10 {
+            let t = k as f64 / FPS;
+            if k == 4 {
+                let s: TrackSighting = sighting.expect("seen on frame 3");
+                assert!((s.t - 0.3).abs() < 1e-9);
+                tracker.add_sighting_distance(&s, z_at(3), 0.0, Cut::default());
+            }
+            let info = tracker.update(t, &[ahead(z_at(k), false)])[0];
+            if k == 3 {
+                assert!(info.is_some_and(|i| i.distance_m.is_none()), "no distance yet: {info:?}");
+                let seen = tracker.sightings();
+                assert_eq!(seen.len(), 1);
+                sighting = Some(seen[0]);
+            }
+            if k >= 4 {
+                let d = info.and_then(|i| i.distance_m).expect("the late distance, carried");
+                assert!((d / z_at(k) - 1.0).abs() < 0.02, "frame {k}: {d} vs {}", z_at(k));
+            }
+        }
+        // A track that died meanwhile is skipped.
+        let stale = sighting.unwrap();
+        let mut other = Tracker::new(TrackerConfig::default());
+        other.add_sighting_distance(&stale, 10.0, 0.0, Cut::default());
+        assert_eq!(other.tracks().count(), 0);
     }
 
     #[test]

@@ -67,14 +67,25 @@ impl RangeFilter {
     /// `gate_sigma` innovation sigmas (0: no gate) once the filter has a rate, unless it is the
     /// [`RESTART_AFTER`]th in a row, which restarts the filter on it.
     pub(super) fn update(&mut self, z: f32, sigma_rel: f32, gate_sigma: f32) {
+        self.update_ago(z, sigma_rel, gate_sigma, 0.0);
+    }
+
+    /// [`update`](Self::update) with a distance measured `ago_s` seconds before the filter's
+    /// time (a depth map that came in late): it observes `Z − ago·Ż`, the state then, to first
+    /// order (the process noise in between is left out: it is small over a frame or two).
+    pub(super) fn update_ago(&mut self, z: f32, sigma_rel: f32, gate_sigma: f32, ago_s: f64) {
         let Some(zm) = usable(z) else { return };
-        let scale = if self.x[0] > 0.0 { self.x[0] } else { zm };
+        let ago = if ago_s.is_finite() { ago_s.max(0.0) } else { 0.0 };
+        let h = RowVector2::new(1.0, -ago);
+        let expected = (h * self.x)[0];
+        let scale = if expected > 0.0 { expected } else { zm };
         let sz = f64::from(sigma_rel) * scale;
-        let s = self.p[(0, 0)] + sz * sz;
+        let ph = self.p * h.transpose();
+        let s = (h * ph)[0] + sz * sz;
         if !s.is_finite() || s <= 0.0 {
             return;
         }
-        let innovation = zm - self.x[0];
+        let innovation = zm - expected;
         if gate_sigma > 0.0 && self.updates >= GATE_AFTER && innovation.abs() > f64::from(gate_sigma) * s.sqrt() {
             self.rejected += 1;
             if self.rejected >= RESTART_AFTER {
@@ -85,14 +96,14 @@ impl RangeFilter {
             return;
         }
         self.rejected = 0;
-        let gain = self.p.column(0) / s;
+        let gain = ph / s;
         let x = self.x + gain * innovation;
-        let p = self.p - gain * self.p.row(0);
+        let p = self.p - gain * ph.transpose();
         if x.iter().chain(p.iter()).all(|v| v.is_finite()) {
             self.x = x;
             self.p = (p + p.transpose()) * 0.5;
             self.updates += 1;
-            self.since_update = 0.0;
+            self.since_update = self.since_update.min(ago);
         }
     }
 
@@ -140,6 +151,22 @@ mod tests {
         assert!((f.distance() - 20.0).abs() < 0.05);
         let (rate, var) = f.closing_rate().unwrap();
         assert!((1.0 / rate - 4.0).abs() < 0.1 && var > 0.0);
+    }
+
+    #[test]
+    fn a_late_reading_counts_at_its_own_time() {
+        // Closing at 5 m/s: a reading taken 0.2 s ago is 1 m further than the distance now.
+        let mut f = RangeFilter::new(40.0, 0.05).unwrap();
+        for k in 1..=30 {
+            f.predict(0.1, 1.0);
+            f.update(40.0 - 0.5 * k as f32, 0.05, 3.0);
+        }
+        let now = f.distance();
+        let (mut late, mut naive) = (f.clone(), f);
+        late.update_ago((now + 1.0) as f32, 0.05, 3.0, 0.2);
+        naive.update((now + 1.0) as f32, 0.05, 3.0);
+        assert!((late.distance() - now).abs() < 0.05, "{} against {now}", late.distance());
+        assert!(naive.distance() - now > 0.1, "read as now, it pulls the distance out: {}", naive.distance());
     }
 
     #[test]
