@@ -8,7 +8,7 @@ mod common;
 use std::hint::black_box;
 
 use criterion::{criterion_group, criterion_main, Criterion};
-use darf_core::camera::Camera;
+use darf_core::ranging::camera::Camera;
 use darf_core::ranging::Ranger;
 use darf_core::{BBox, FrameOutput};
 

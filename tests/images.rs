@@ -71,7 +71,7 @@ fn kitti_000003_car_at_its_distance() {
 fn match_cars<'a>(labels: &[common::Label], dets: &'a [RangedDetection]) -> Vec<(common::Label, &'a RangedDetection)> {
     let cars: Vec<common::Label> = labels.iter().filter(|l| l.class == "Car" || l.class == "Van").cloned().collect();
     let car_dets: Vec<&RangedDetection> = dets.iter().filter(|d| d.class == "car").collect();
-    darf_core::kitti::match_detections(&cars, car_dets.iter().map(|d| (d.class.as_str(), d.bbox)), 0.5)
+    darf_core::eval::kitti::match_detections(&cars, car_dets.iter().map(|d| (d.class.as_str(), d.bbox)), 0.5)
         .into_iter()
         .map(|(i, j)| (cars[i].clone(), car_dets[j]))
         .collect()

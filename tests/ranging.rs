@@ -4,10 +4,10 @@
 mod common;
 
 use common::{config, data, kitti_stems};
-use darf_core::camera::Camera;
+use darf_core::ranging::camera::Camera;
 use darf_core::depth::{DepthKind, DepthMap};
 use darf_core::eval::{evaluate_kitti, EvalOptions};
-use darf_core::kitti::{read_calib, read_labels, Dataset};
+use darf_core::eval::kitti::{read_calib, read_labels, Dataset};
 use darf_core::ranging::{Ranger, RangingConfig, RangingMethod};
 use darf_core::Pipeline;
 

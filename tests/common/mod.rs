@@ -26,12 +26,12 @@ pub fn config() -> Config {
     Config::default().with_models_dir(models())
 }
 
-pub use darf_core::kitti::Label;
+pub use darf_core::eval::kitti::Label;
 
 /// The labelled objects (not `DontCare` regions) of a shared KITTI frame.
 pub fn read_labels(stem: &str) -> Vec<Label> {
     let path = data("kitti/label_2").join(format!("{stem}.txt"));
-    let labels = darf_core::kitti::read_labels(&path).unwrap_or_else(|e| panic!("{e}"));
+    let labels = darf_core::eval::kitti::read_labels(&path).unwrap_or_else(|e| panic!("{e}"));
     labels.into_iter().filter(|l| !l.is_dont_care()).collect()
 }
 

@@ -5,9 +5,9 @@ use std::io::Write;
 use std::path::PathBuf;
 
 use anyhow::{Context, Result};
-use darf_core::calibrate::{calibrate, read_samples, write_samples, Sample};
+use darf_core::ranging::calibrate::{calibrate, read_samples, write_samples, Sample};
 use darf_core::eval::{evaluate_kitti, EvalOptions};
-use darf_core::kitti::Dataset;
+use darf_core::eval::kitti::Dataset;
 use darf_core::Pipeline;
 
 use darf_core::args::ModelArgs;

@@ -7,10 +7,10 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use anyhow::{bail, ensure, Context, Result};
-use darf_core::camera::Camera;
+use darf_core::ranging::camera::Camera;
 use darf_core::eval::{evaluate_kitti, track_frames, EvalOptions};
-use darf_core::kitti::{read_track_labels, Dataset};
-use darf_core::mot::{evaluate_tracking, TrackingEvalOptions};
+use darf_core::eval::kitti::{read_track_labels, Dataset};
+use darf_core::eval::mot::{evaluate_tracking, TrackingEvalOptions};
 use darf_core::Pipeline;
 
 use darf_core::args::ModelArgs;
@@ -225,7 +225,7 @@ struct TrackingCostReport {
     /// Frames by what ran on them.
     runs: darf_core::schedule::ScheduleCounts,
     #[serde(flatten)]
-    accuracy: darf_core::mot::TrackingReport,
+    accuracy: darf_core::eval::mot::TrackingReport,
 }
 
 impl TrackingCostReport {

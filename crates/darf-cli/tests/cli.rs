@@ -199,7 +199,7 @@ fn calibrate_fits_all_five_and_its_file_drives_the_calibrated_method() {
     }
     let best = table.lines().find(|l| l.contains("← best")).expect("a best model");
     assert!(best.starts_with("polynomial"), "samples from the polynomial: {table}");
-    let calibration = darf_core::calibrate::Calibration::from_file(&cal).unwrap();
+    let calibration = darf_core::ranging::calibrate::Calibration::from_file(&cal).unwrap();
     assert_eq!(calibration.model, darf_core::ranging::DistanceModel::Polynomial);
     assert!((calibration.coefficients[0] - 11.68).abs() < 1.0, "{:?}", calibration.coefficients);
     assert_eq!(calibration.fits.len(), 5);
@@ -269,7 +269,7 @@ fn collect_writes_samples_from_labelled_frames() {
     let csv = dir.path().join("samples.csv");
     let out = darf_sub(&["calibrate"], &["--collect", dir.path().to_str().unwrap(), "-o", csv.to_str().unwrap()]);
     assert!(out.status.success(), "{}", stderr(&out));
-    let samples = darf_core::calibrate::read_samples(&csv).unwrap();
+    let samples = darf_core::ranging::calibrate::read_samples(&csv).unwrap();
     assert!(samples.len() >= 8, "{} samples", samples.len());
     // 000003's one car is among them, at its label's distance.
     assert!(samples.iter().any(|s| s.class.as_deref() == Some("Car") && s.distance_m == 13.22), "{samples:?}");

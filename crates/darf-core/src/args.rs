@@ -4,7 +4,7 @@
 use std::path::PathBuf;
 
 use clap::Args;
-use crate::camera::CameraConfig;
+use crate::ranging::camera::CameraConfig;
 use crate::depth::DepthPreset;
 use crate::ranging::RangingMethod;
 use crate::schedule::ScheduleMode;

@@ -18,7 +18,7 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
-use crate::camera::CameraConfig;
+use crate::ranging::camera::CameraConfig;
 use crate::darf::DarfConfig;
 use crate::depth::DepthPreset;
 use crate::detect::{DetectorFormat, Thresholds};

@@ -25,8 +25,6 @@
 pub mod annotate;
 #[cfg(feature = "clap")]
 pub mod args;
-pub mod calibrate;
-pub mod camera;
 pub mod config;
 pub mod darf;
 pub mod depth;
@@ -35,13 +33,10 @@ pub mod error;
 pub mod eval;
 pub mod geometry;
 pub mod input;
-pub mod kitti;
-pub mod mot;
 pub mod output;
 pub mod pipeline;
 pub mod preprocess;
 pub mod ranging;
-pub mod roadscale;
 pub mod roi;
 pub mod runtime;
 pub mod schedule;

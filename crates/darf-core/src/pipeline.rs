@@ -8,7 +8,7 @@ use std::time::{Duration, Instant};
 
 use image::RgbImage;
 
-use crate::camera::Camera;
+use crate::ranging::camera::Camera;
 use crate::config::Config;
 use crate::darf::{DarfFilter, Roi};
 use crate::depth::{DepthEstimator, DepthMap};

@@ -107,7 +107,7 @@ impl StreamPipeline {
     }
 
     /// Sets the camera ranging uses from the next frame on.
-    pub fn set_camera(&mut self, camera: Option<crate::camera::Camera>) -> Result<()> {
+    pub fn set_camera(&mut self, camera: Option<crate::ranging::camera::Camera>) -> Result<()> {
         self.detect.set_camera(camera)
     }
 

@@ -42,7 +42,7 @@ use serde::{Deserialize, Serialize};
 
 pub use change::ChangeDetector;
 
-use crate::camera::Camera;
+use crate::ranging::camera::Camera;
 use crate::darf::regions::merge_by_cost;
 use crate::darf::Roi;
 use crate::depth::DepthMap;

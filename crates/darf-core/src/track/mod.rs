@@ -47,7 +47,7 @@ mod range;
 
 use serde::{Deserialize, Serialize};
 
-use crate::camera::Camera;
+use crate::ranging::camera::Camera;
 use crate::error::{Error, Result};
 use crate::geometry::BBox;
 use crate::output::{FrameResult, RangedDetection};

@@ -38,7 +38,7 @@ use std::fmt;
 use serde::{Deserialize, Serialize};
 
 use crate::geometry::BBox;
-use crate::kitti::{kitti_classes_for, TrackLabel};
+use super::kitti::{kitti_classes_for, TrackLabel};
 use crate::output::FrameResult;
 use crate::track::assign::assign_weights as assign;
 
@@ -647,7 +647,7 @@ mod tests {
     #[test]
     fn the_real_labels_score_themselves_perfectly() {
         let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data/kitti_tracking/0000/label_02/0000.txt");
-        let labels = crate::kitti::read_track_labels(&path).unwrap();
+        let labels = crate::eval::kitti::read_track_labels(&path).unwrap();
         let coco = |kitti: &str| match kitti {
             "Car" | "Van" => "car",
             "Truck" => "truck",

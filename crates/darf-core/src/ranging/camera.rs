@@ -44,7 +44,7 @@ impl CameraConfig {
     /// The camera these settings describe; a missing intrinsic or an impossible value is an error.
     pub fn resolve(&self) -> Result<Camera> {
         let from_file = match &self.kitti_calib {
-            Some(path) => Some(crate::kitti::read_calib(path)?.p2_intrinsics()),
+            Some(path) => Some(crate::eval::kitti::read_calib(path)?.p2_intrinsics()),
             None => None,
         };
         let pick = |explicit: Option<f64>, i: usize, name: &str| {
@@ -84,7 +84,7 @@ pub struct Camera {
 impl Camera {
     /// A level camera (no pitch or roll) from a KITTI calibration file's `P2`.
     pub fn from_kitti_calib(path: &Path, height_m: f64) -> Result<Self> {
-        let [fx, fy, cx, cy] = crate::kitti::read_calib(path)?.p2_intrinsics();
+        let [fx, fy, cx, cy] = crate::eval::kitti::read_calib(path)?.p2_intrinsics();
         let camera = Camera { fx, fy, cx, cy, height_m, pitch: 0.0, roll: 0.0 };
         camera.validate()?;
         Ok(camera)

@@ -13,7 +13,7 @@ use nalgebra::{DMatrix, DVector};
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
-use crate::ranging::DistanceModel;
+use super::model::DistanceModel;
 
 /// One calibration sample: an object's relative depth (SPEC §2.4) and its true distance.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -9,7 +9,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::camera::Camera;
+use super::camera::Camera;
 use crate::depth::{DepthKind, DepthMap};
 use crate::geometry::BBox;
 

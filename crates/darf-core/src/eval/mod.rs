@@ -2,7 +2,7 @@
 //!
 //! Each frame runs through the pipeline once (with the frame's own camera from its `P2` and a
 //! given mounting height); detections are matched to labels (IoU ≥ 0.5, COCO→KITTI classes,
-//! see [`crate::kitti::kitti_classes_for`]), and every method ranges the same detections on the
+//! see [`crate::eval::kitti::kitti_classes_for`]), and every method ranges the same detections on the
 //! same depth map, so the figures differ only by the method.
 
 use std::collections::BTreeMap;
@@ -11,17 +11,19 @@ use std::time::Instant;
 use image::RgbImage;
 use serde::{Deserialize, Serialize};
 
-use crate::camera::Camera;
+pub mod kitti;
+pub mod mot;
+
 use crate::error::{Error, Result};
 use crate::geometry::BBox;
 use crate::input::read_image;
-use crate::kitti::{is_evaluated, match_detections, read_labels, Dataset};
-use crate::mot::TrackedFrame;
 use crate::output::FrameResult;
-use crate::pipeline::Pipeline;
+use crate::pipeline::{FrameOptions, Pipeline};
+use crate::ranging::camera::Camera;
 use crate::ranging::{ObjectStatistic, Ranger, RangingConfig, RangingMethod};
-use crate::pipeline::FrameOptions;
 use crate::roi::detect_full;
+use kitti::{is_evaluated, match_detections, read_labels, Dataset};
+use mot::TrackedFrame;
 use crate::schedule::ScheduleCounts;
 use crate::stream::StreamPipeline;
 
@@ -222,7 +224,7 @@ pub fn evaluate_kitti(
         let pairs: Vec<(f64, f64)> =
             objects.iter().filter_map(|o| o.distances.get(name).copied().flatten().map(|d| (d, o.z))).collect();
         missing.insert(name.clone(), objects.len() - pairs.len());
-        let bins = crate::calibrate::RANGE_BINS
+        let bins = crate::ranging::calibrate::RANGE_BINS
             .iter()
             .map(|&(lo, hi, label)| {
                 let in_bin: Vec<(f64, f64)> = pairs.iter().copied().filter(|&(_, z)| z >= lo && z < hi).collect();
@@ -267,7 +269,7 @@ pub struct TrackRun {
 }
 
 /// Runs a sequence's frames, `(index, timestamp_ms, image)` in order, through `stream` (which
-/// schedules and tracks them), for [`crate::mot::evaluate_tracking`] (`source` names them in
+/// schedules and tracks them), for [`crate::eval::mot::evaluate_tracking`] (`source` names them in
 /// errors): one [`TrackedFrame`] per frame given (its tracked detections only, at the frame's own
 /// timestamp), in the same order. With `time_detector`, the full-frame detector alone is timed on
 /// every frame too, interleaved, for the cost ratio. `progress` sees each frame's result. A frame
