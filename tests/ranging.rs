@@ -122,3 +122,29 @@ fn ground_plane_and_fused_need_a_camera() {
         assert!(e.contains(method.as_str()) && e.contains("camera"), "{e}");
     }
 }
+
+#[test]
+fn pydnet_relative_depth_is_ranged_in_metres_by_the_road_fit() {
+    // A real relative-depth net: the road-plane fit gives its scale and shift per frame.
+    let cfg = config().with_depth(darf_core::depth::DepthPreset::Pydnet, None);
+    let mut pipeline = Pipeline::new(&cfg).unwrap();
+    let dataset = Dataset::open(&data("kitti")).unwrap();
+    let (report, _) = evaluate_kitti(&mut pipeline, &dataset, &EvalOptions::default(), |_, _, _| {}).unwrap();
+    eprintln!("{}", report.table());
+    assert_eq!(report.default_method, "fused");
+    let median = |name: &str| report.methods[name].overall.abs_rel_median.unwrap();
+    assert!(report.methods["fused"].overall.n >= 80, "{report:?}");
+    assert!(median("fused") <= 0.13, "PyDNet + fused median {}", median("fused"));
+    // The thesis curve was fitted to DPT's relative depth, not PyDNet's: far off.
+    assert!(median("thesis") > 2.0 * median("fused"));
+
+    let frame = darf_core::input::read_image(&data("kitti/image_2/000003.png")).unwrap();
+    let calib = Camera::from_kitti_calib(&data("kitti/calib/000003.txt"), 1.65).unwrap();
+    pipeline.set_camera(Some(calib)).unwrap();
+    let out = pipeline.process(&frame, 0, "000003.png").unwrap();
+    assert_eq!(out.ranging.method, "fused");
+    assert!(out.ranging.road_fit.as_ref().is_some_and(|f| f.reliable), "{:?}", out.ranging);
+    let car = out.detections.iter().filter(|d| d.class == "car").max_by(|a, b| a.confidence.total_cmp(&b.confidence)).expect("the car");
+    let z = car.distance_m.unwrap();
+    assert!((10.0..=17.0).contains(&z), "the car in 000003 at {z} m");
+}

@@ -18,7 +18,7 @@ pub struct ModelArgs {
     #[arg(long, env = "DARF_MODELS", value_name = "DIR")]
     pub models: Option<PathBuf>,
 
-    /// Depth network preset: midas-small, dpt-hybrid, dpt-large, rtmonodepth.
+    /// Depth network preset: midas-small, dpt-hybrid, dpt-large, rtmonodepth, pydnet.
     #[arg(long, value_name = "PRESET")]
     pub depth: Option<DepthPreset>,
 

@@ -4,6 +4,7 @@
 //! pixel `(x, y)`) and says what its values mean ([`DepthKind`]).
 
 mod midas;
+mod pydnet;
 mod rtmonodepth;
 
 use std::path::Path;
@@ -13,6 +14,7 @@ use image::RgbImage;
 use serde::{Deserialize, Serialize};
 
 pub use midas::MidasDepth;
+pub use pydnet::PyDNet;
 pub use rtmonodepth::RtMonoDepth;
 
 use crate::error::{Error, Result};
@@ -126,11 +128,13 @@ pub enum DepthPreset {
     DptLarge,
     /// RT-MonoDepth-S trained on KITTI: 640×192, metric depth.
     Rtmonodepth,
+    /// Mobile PyDNet trained on KITTI: 640×192 in, half-resolution relative inverse depth out.
+    Pydnet,
 }
 
 impl DepthPreset {
-    pub const ALL: [DepthPreset; 4] =
-        [DepthPreset::MidasSmall, DepthPreset::DptHybrid, DepthPreset::DptLarge, DepthPreset::Rtmonodepth];
+    pub const ALL: [DepthPreset; 5] =
+        [DepthPreset::MidasSmall, DepthPreset::DptHybrid, DepthPreset::DptLarge, DepthPreset::Rtmonodepth, DepthPreset::Pydnet];
 
     pub fn as_str(&self) -> &'static str {
         match self {
@@ -138,6 +142,7 @@ impl DepthPreset {
             DepthPreset::DptHybrid => "dpt-hybrid",
             DepthPreset::DptLarge => "dpt-large",
             DepthPreset::Rtmonodepth => "rtmonodepth",
+            DepthPreset::Pydnet => "pydnet",
         }
     }
 
@@ -148,6 +153,7 @@ impl DepthPreset {
             DepthPreset::DptHybrid => "dpt_hybrid_384.onnx",
             DepthPreset::DptLarge => "dpt_large_384.onnx",
             DepthPreset::Rtmonodepth => "rtmonodepth_s_dyn_int8.onnx",
+            DepthPreset::Pydnet => "pydnet_mobile_kitti_192x640.onnx",
         }
     }
 
@@ -162,6 +168,7 @@ impl DepthPreset {
     pub fn load_sized(&self, path: &Path, runtime: &RuntimeConfig, input_size: Option<[u32; 2]>) -> Result<Box<dyn DepthEstimator>> {
         Ok(match self {
             DepthPreset::Rtmonodepth => Box::new(RtMonoDepth::load(path, runtime, input_size)?),
+            DepthPreset::Pydnet => Box::new(PyDNet::load(path, runtime, input_size)?),
             _ => Box::new(MidasDepth::load(path, *self, runtime, input_size)?),
         })
     }
@@ -212,9 +219,15 @@ impl DepthIo {
     }
 
     pub fn check(info: &ModelInfo, preset: &str, expected: (u32, u32)) -> Result<Self> {
+        DepthIo::check_scaled(info, preset, expected, 1)
+    }
+
+    /// [`check`](Self::check) for a network whose output is `1 / output_div` of its input's size.
+    pub fn check_scaled(info: &ModelInfo, preset: &str, expected: (u32, u32), output_div: u32) -> Result<Self> {
         let (ew, eh) = expected;
+        let (ow, oh) = (ew / output_div, eh / output_div);
         let want_in = format!("[1, 3, {eh}, {ew}]");
-        let want_out = format!("[1, {eh}, {ew}] or [1, 1, {eh}, {ew}]");
+        let want_out = format!("[1, {oh}, {ow}] or [1, 1, {oh}, {ow}]");
         let refuse = |detail: String| Error::Contract { path: info.path.clone(), preset: preset.to_owned(), detail };
         let shapes = |t: &[TensorInfo]| t.iter().map(|t| format!("{} {}", t.name, t.shape_string())).collect::<Vec<_>>().join(", ");
         let (input, output) = match (info.inputs.as_slice(), info.outputs.as_slice()) {
@@ -242,7 +255,7 @@ impl DepthIo {
             4 if matches!(out[0], None | Some(1)) && matches!(out[1], None | Some(1)) => Some((out[3], out[2])),
             _ => None,
         };
-        let matches_input = |d: Option<i64>, want: u32| d.is_none_or(|v| v == want as i64);
+        let matches_input = |d: Option<i64>, want: u32| d.is_none_or(|v| v == (want / output_div) as i64);
         match spatial {
             Some((w, h)) if matches_input(w, size.0) && matches_input(h, size.1) => {}
             _ => {
@@ -250,7 +263,7 @@ impl DepthIo {
                     "output `{}` is {}, expected {} for input {}",
                     output.name,
                     output.shape_string(),
-                    format_args!("[1, {h}, {w}] or [1, 1, {h}, {w}]", h = size.1, w = size.0),
+                    format_args!("[1, {h}, {w}] or [1, 1, {h}, {w}]", h = size.1 / output_div, w = size.0 / output_div),
                     input.shape_string()
                 )))
             }
