@@ -148,3 +148,51 @@ fn pydnet_relative_depth_is_ranged_in_metres_by_the_road_fit() {
     let z = car.distance_m.unwrap();
     assert!((10.0..=17.0).contains(&z), "the car in 000003 at {z} m");
 }
+
+#[test]
+fn self_calibration_finds_the_camera_from_the_frames_alone() {
+    // No calibration file reaches the pipeline: the camera comes from the objects' boxes.
+    let mut pipeline = Pipeline::new(&config()).unwrap();
+    let options = EvalOptions { self_calibrate: true, ..EvalOptions::default() };
+    let (report, _) = evaluate_kitti(&mut pipeline, &Dataset::open(&data("kitti")).unwrap(), &options, |_, _, _| {}).unwrap();
+    eprintln!("{}", report.table());
+    let check = report.camera.as_ref().expect("the camera found");
+    assert!(check.estimate.converged, "{check:?}");
+    assert!(check.height_error_rel < 0.10, "height {} against {}", check.estimate.height_m, check.true_height_m);
+    assert!(check.horizon_error_deg < 1.0, "horizon {} against {}", check.estimate.horizon_y, check.true_cy);
+    assert_eq!(report.default_method, "fused");
+    let median = report.methods["fused"].overall.abs_rel_median.unwrap();
+    assert!(median <= 0.08, "uncalibrated fused median {median}");
+}
+
+#[test]
+fn through_another_lens_the_height_and_horizon_hold_and_a_known_focal_ranges_it() {
+    let dir = tempfile::tempdir().unwrap();
+    common::recamera(dir.path(), 2.0 / 3.0);
+    let dataset = Dataset::open(dir.path()).unwrap();
+    let true_fx = read_calib(&dir.path().join("calib/000003.txt")).unwrap().p2_intrinsics()[0];
+    let options = EvalOptions { self_calibrate: true, ..EvalOptions::default() };
+
+    // The stated field of view is the wrong one here: height and horizon still come out right.
+    let mut pipeline = Pipeline::new(&config()).unwrap();
+    let (report, _) = evaluate_kitti(&mut pipeline, &dataset, &options, |_, _, _| {}).unwrap();
+    let check = report.camera.as_ref().expect("the camera found");
+    eprintln!("field of view assumed: {}", report.table());
+    assert!(check.estimate.converged && check.height_error_rel < 0.10 && check.horizon_error_deg < 1.0, "{check:?}");
+
+    // With the focal length known (as metadata or configuration would give it) the rest is
+    // self-calibrated and the distances are right again.
+    let mut cfg = config();
+    cfg.camera = Some(darf_core::ranging::camera::CameraConfig {
+        mode: darf_core::ranging::camera::CameraMode::Auto,
+        fx: Some(true_fx),
+        ..Default::default()
+    });
+    let mut pipeline = Pipeline::new(&cfg).unwrap();
+    let (report, _) = evaluate_kitti(&mut pipeline, &dataset, &options, |_, _, _| {}).unwrap();
+    eprintln!("focal known: {}", report.table());
+    let check = report.camera.as_ref().unwrap();
+    assert!((check.estimate.fx - true_fx).abs() < 1e-6);
+    let median = report.methods["fused"].overall.abs_rel_median.unwrap();
+    assert!(median <= 0.10, "fused median {median} through the longer lens");
+}

@@ -15,8 +15,14 @@ use darf_core::args::ModelArgs;
 #[derive(Debug, clap::Args)]
 pub struct Args {
     /// Samples CSV with columns relative_depth,distance_m (optional: class).
-    #[arg(required_unless_present = "collect")]
+    #[arg(required_unless_present_any = ["collect", "auto"])]
     samples: Option<PathBuf>,
+
+    /// Instead, self-calibrate the camera from a video (or a folder of one camera's images):
+    /// its height, horizon, pitch and roll from the objects it sees, written as a `[camera]`
+    /// section (default: standard output) to pass with --config.
+    #[arg(long, value_name = "INPUT", conflicts_with_all = ["samples", "collect"])]
+    auto: Option<String>,
 
     /// Instead of fitting, write samples from a KITTI-layout folder (image_2/, label_2/, calib/):
     /// the pipeline's detections matched to labels, with the labels' distances.
@@ -40,6 +46,9 @@ pub fn run(args: Args) -> Result<std::process::ExitCode> {
     if let Some(dir) = &args.collect {
         return collect(&args, dir);
     }
+    if let Some(input) = &args.auto {
+        return auto(&args, input);
+    }
     let Some(path) = &args.samples else { anyhow::bail!("give a samples CSV or --collect DIR") };
     let samples = read_samples(path)?;
     let report = calibrate(&samples, path)?;
@@ -54,6 +63,69 @@ pub fn run(args: Args) -> Result<std::process::ExitCode> {
         target.display(),
         target.display()
     );
+    Ok(std::process::ExitCode::SUCCESS)
+}
+
+/// At most this many frames a second of video are looked at: the same objects come back frame
+/// after frame, and repeats would only make the fit surer than it is.
+const AUTO_FRAMES_PER_S: f64 = 2.0;
+
+fn auto(args: &Args, input: &str) -> Result<std::process::ExitCode> {
+    let mut config = args.models.config()?;
+    let mut camera = config.camera.clone().unwrap_or_default();
+    camera.mode = darf_core::ranging::camera::CameraMode::Auto;
+    config.camera = Some(camera);
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let timeout = std::time::Duration::from_secs(10);
+    let (info, _) = crate::source::open(input, crate::source::Selection { start: 0, every: 1, max: Some(1) }, timeout, stop.clone())?;
+    let every = info.fps.map_or(1, |fps| (fps / AUTO_FRAMES_PER_S).round().max(1.0) as u64);
+    let (info, items) = crate::source::open(input, crate::source::Selection { start: 0, every, max: Some(600) }, timeout, stop)?;
+    let mut pipeline = Pipeline::new(&config).context("loading models")?;
+    let bar = crate::progress::frames(info.frames.map_or(0, |n| n.div_ceil(every).min(600)), false);
+    for item in items {
+        if let crate::source::Item::Frame { index, image, source, .. } = item? {
+            if let Err(e) = pipeline.process(&image, index, &source) {
+                bar.suspend(|| eprintln!("warning: {source}: frame {index} skipped: {e}"));
+            }
+        }
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    let Some(estimate) = pipeline.camera_estimate().cloned() else { anyhow::bail!("{input}: no frame could be processed") };
+    eprintln!(
+        "{} of {} objects: height {:.2} ± {:.2} m, horizon row {:.1} ± {:.1}, pitch {:.2}°, roll {:.2}°, fx {:.0} (from {})",
+        estimate.objects,
+        estimate.objects_seen,
+        estimate.height_m,
+        estimate.height_sigma_m,
+        estimate.horizon_y,
+        estimate.horizon_sigma_px,
+        estimate.pitch_deg,
+        estimate.roll_deg,
+        estimate.fx,
+        if config.camera.as_ref().is_some_and(|c| c.fx.is_some()) { "the configuration" } else { "the field of view" },
+    );
+    let Some(camera) = estimate.camera() else {
+        anyhow::bail!("{input}: the camera could not be calibrated: {}", estimate.reason.as_deref().unwrap_or("no estimate"));
+    };
+    let toml = format!(
+        "# Self-calibrated by `darf-cli calibrate --auto {input}` from {} objects.\n[camera]\nfx = {:.2}\nfy = {:.2}\ncx = {:.2}\ncy = {:.2}\nheight_m = {:.3}\npitch_deg = {:.3}\nroll_deg = {:.3}\n",
+        estimate.objects,
+        camera.fx,
+        camera.fy,
+        camera.cx,
+        camera.cy,
+        camera.height_m,
+        camera.pitch.to_degrees(),
+        camera.roll.to_degrees(),
+    );
+    match &args.output {
+        Some(path) => {
+            std::fs::write(path, &toml).with_context(|| format!("cannot write {}", path.display()))?;
+            eprintln!("camera written to {} (use it with --config {})", path.display(), path.display());
+        }
+        None => print!("{toml}"),
+    }
     Ok(std::process::ExitCode::SUCCESS)
 }
 

@@ -53,6 +53,12 @@ struct CommonArgs {
     #[arg(long, short)]
     quiet: bool,
 
+    /// Hide the calibration files from the pipeline: the camera is self-calibrated from the
+    /// frames (kitti: in a first pass, then used for all; kitti-tracking: online, as on a
+    /// video of one's own) and reported against the true one. Labels still score.
+    #[arg(long)]
+    self_calibrate: bool,
+
     #[command(flatten)]
     models: ModelArgs,
 }
@@ -86,7 +92,7 @@ fn kitti(args: CommonArgs) -> Result<std::process::ExitCode> {
     let dataset = Dataset::open(&args.dir)?;
     ensure!(!dataset.stems.is_empty(), "{}: no images in image_2/", args.dir.display());
     let mut pipeline = Pipeline::new(&config).context("loading models")?;
-    let options = EvalOptions { camera_height_m: height, max_frames: args.max_frames, ..EvalOptions::default() };
+    let options = EvalOptions { camera_height_m: height, max_frames: args.max_frames, self_calibrate: args.self_calibrate, ..EvalOptions::default() };
     let bar = crate::progress::frames(dataset.stems.len() as u64, args.quiet);
     let (report, _) = evaluate_kitti(&mut pipeline, &dataset, &options, |i, _, stem| {
         bar.set_position(i as u64 + 1);
@@ -144,7 +150,9 @@ fn kitti_tracking(args: CommonArgs) -> Result<std::process::ExitCode> {
     let selection = Selection { start: args.start, every: 1, max: args.max_frames.map(|n| n as u64) };
     let (info, items) = source::open(&video, selection, Duration::from_secs(10), Arc::new(AtomicBool::new(false)))?;
     let mut pipeline = Pipeline::new(&config).context("loading models")?;
-    pipeline.set_camera(Some(camera))?;
+    if !args.self_calibrate {
+        pipeline.set_camera(Some(camera))?;
+    }
     // One untimed pass of both networks, so that their first-run set-up is in no timing.
     if let Some(Ok(Item::Frame { image, .. })) = source::open(&video, Selection { start: 0, every: 1, max: Some(1) }, Duration::from_secs(10), Arc::new(AtomicBool::new(false)))?.1.next() {
         pipeline.process(&image, 0, &video)?;
@@ -196,6 +204,14 @@ fn kitti_tracking(args: CommonArgs) -> Result<std::process::ExitCode> {
         depth_ms_per_frame: run.depth_ms_per_frame,
         depth_ratio: run.depth_ms_per_frame / detector_ms,
         runs: run.counts,
+        camera: stream.camera_estimate().cloned().map(|estimate| darf_core::eval::CameraCheck {
+            true_fx: camera.fx,
+            true_cy: camera.cy,
+            true_height_m: camera.height_m,
+            height_error_rel: (estimate.height_m - camera.height_m).abs() / camera.height_m,
+            horizon_error_deg: ((estimate.horizon_y - camera.cy) / camera.fx).atan().to_degrees().abs(),
+            estimate,
+        }),
         accuracy,
     };
     print_report(args.json, &report, || report.table())?;
@@ -224,6 +240,9 @@ struct TrackingCostReport {
     depth_ratio: f64,
     /// Frames by what ran on them.
     runs: darf_core::schedule::ScheduleCounts,
+    /// With --self-calibrate: the camera found by the end, against the sequence's.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    camera: Option<darf_core::eval::CameraCheck>,
     #[serde(flatten)]
     accuracy: darf_core::eval::mot::TrackingReport,
 }

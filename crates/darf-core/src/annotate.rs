@@ -189,6 +189,7 @@ mod tests {
                 statistic: None,
                 fallback_from: None,
                 road_fit: None,
+                camera: None,
             },
             timings_ms: Default::default(),
         };

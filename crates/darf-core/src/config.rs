@@ -201,6 +201,19 @@ impl Config {
             if c.height_m.is_nan() || c.height_m <= 0.0 {
                 return err(format!("camera.height_m must be positive, got {}", c.height_m));
             }
+            if !(c.hfov_deg > 1.0 && c.hfov_deg < 179.0) {
+                return err(format!("camera.hfov_deg must be between 1 and 179 degrees, got {}", c.hfov_deg));
+            }
+            for (name, v) in [("fx", c.fx), ("fy", c.fy)] {
+                if let Some(v) = v.filter(|v| !(v.is_finite() && *v > 0.0)) {
+                    return err(format!("camera.{name} must be a positive focal length in pixels, got {v}"));
+                }
+            }
+        }
+        for (class, prior) in &self.ranging.class_heights {
+            if !(prior.height_m > 0.0 && prior.height_m.is_finite() && prior.sigma_m > 0.0 && prior.sigma_m.is_finite()) {
+                return err(format!("ranging.class_heights.{class}: height_m and sigma_m must be positive, got {prior:?}"));
+            }
         }
         let r = &self.ranging.road_fit;
         if !(r.inlier_tolerance > 0.0 && r.min_ground_m > 0.0 && r.max_ground_m > r.min_ground_m && r.step_px > 0) {
@@ -232,6 +245,14 @@ mod tests {
         assert!((camera.pitch - 1f64.to_radians()).abs() < 1e-12);
         assert_eq!(Config::from_toml_str(&config.to_toml()).unwrap(), config);
         assert!(Config::from_toml_str("[camera]\nheight_m = -1.0").is_err());
+        // Self-calibration's settings: a zero focal length or field of view is refused by name.
+        let err = Config::from_toml_str("[camera]\nmode = \"auto\"\nfx = 0.0").unwrap_err().to_string();
+        assert!(err.contains("camera.fx"), "{err}");
+        assert!(Config::from_toml_str("[camera]\nmode = \"auto\"\nhfov_deg = 0.0").unwrap_err().to_string().contains("hfov_deg"));
+        let c = Config::from_toml_str("[ranging.class_heights]\nrickshaw = { height_m = 1.9, sigma_m = 0.15 }").unwrap();
+        assert_eq!(c.ranging.class_heights["rickshaw"].height_m, 1.9);
+        assert_eq!(c.ranging.class_heights["car"].height_m, 1.5, "the defaults stay");
+        assert!(Config::from_toml_str("[ranging.class_heights]\ncng = { height_m = 0.0, sigma_m = 0.1 }").is_err());
         assert!(Config::from_toml_str("[ranging]\nmethod = \"sonar\"").is_err());
     }
 

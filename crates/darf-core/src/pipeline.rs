@@ -8,7 +8,11 @@ use std::time::{Duration, Instant};
 
 use image::RgbImage;
 
-use crate::ranging::camera::Camera;
+use crate::ranging::camera::{Camera, CameraMode};
+use crate::ranging::selfcal::{CameraEstimate, SelfCalConfig, SelfCalibration};
+
+/// Objects self-calibration needs before its camera is used.
+const SELFCAL_MIN_OBJECTS: usize = 20;
 use crate::config::Config;
 use crate::darf::{DarfFilter, Roi};
 use crate::depth::{DepthEstimator, DepthMap};
@@ -84,6 +88,8 @@ pub struct DetectStage {
     detector: Box<dyn Detector>,
     filter: DarfFilter,
     ranger: Ranger,
+    /// Where the camera is estimated from the frames.
+    selfcal: Option<SelfCalibration>,
     config: Config,
 }
 
@@ -96,14 +102,24 @@ impl DetectStage {
         self.detector.as_mut()
     }
 
-    /// Sets the camera ranging uses from the next frame on (a per-frame calibration, as in KITTI).
+    /// Sets the camera ranging uses from the next frame on (a per-frame calibration, as in
+    /// KITTI); a camera given so ends self-calibration.
     pub fn set_camera(&mut self, camera: Option<Camera>) -> Result<()> {
+        if camera.is_some() {
+            self.selfcal = None;
+        }
         self.ranger.set_camera(camera)
     }
 
     /// The ranging in use.
     pub fn ranger(&self) -> &Ranger {
         &self.ranger
+    }
+
+    /// The camera self-calibration has so far; `None` where a camera is given (or before the
+    /// first frame).
+    pub fn camera_estimate(&self) -> Option<&CameraEstimate> {
+        self.selfcal.as_ref().and_then(SelfCalibration::estimate)
     }
 
     /// Finishes one frame given its depth.
@@ -219,14 +235,28 @@ impl DetectStage {
         let t_detect = start.elapsed();
 
         let objects: Vec<(&str, crate::geometry::BBox)> = detections.iter().map(|d| (d.class.as_str(), d.bbox)).collect();
+        // The camera from the objects, on the frames ranged by depth (on video the same objects
+        // come back frame after frame: these are spread out in time).
+        let estimate = match (&mut self.selfcal, &fresh) {
+            (Some(cal), Some(_)) => {
+                let estimate = cal.observe(w, h, detections.iter().map(|d| (d.class.as_str(), d.bbox, d.confidence))).clone();
+                if let Some(camera) = estimate.camera() {
+                    self.ranger.set_camera(Some(camera))?;
+                }
+                Some(estimate)
+            }
+            (Some(cal), None) => cal.estimate().cloned(),
+            (None, _) => None,
+        };
         // Without this frame's depth, distances come from the tracks (the scheduler's finish).
-        let (ranges, info) = match &fresh {
+        let (ranges, mut info) = match &fresh {
             Some(d) => {
                 let ranging = self.ranger.range_frame(d, &objects);
                 (ranging.ranges.into_iter().map(|r| (r.relative_depth, r.distance_m, r.centre_offset_m)).collect(), ranging.info)
             }
             None => (vec![(f32::NAN, None, 0.0); detections.len()], self.ranger.info()),
         };
+        info.camera = estimate;
         let detections = detections
             .into_iter()
             .zip(ranges)
@@ -324,7 +354,20 @@ impl Pipeline {
 
     /// Builds a pipeline around already loaded stages (a custom depth net or detector).
     pub fn from_parts(config: &Config, depth: Box<dyn DepthEstimator>, detector: Box<dyn Detector>) -> Result<Self> {
-        let camera = config.camera.as_ref().map(|c| c.resolve()).transpose()?;
+        let mode = config.camera.as_ref().map_or(CameraMode::Auto, |c| c.mode);
+        let camera = match (&config.camera, mode) {
+            (Some(c), CameraMode::Given) => Some(c.resolve()?),
+            _ => None,
+        };
+        let selfcal = (mode == CameraMode::Auto).then(|| {
+            let c = config.camera.clone().unwrap_or_default();
+            SelfCalibration::new(SelfCalConfig {
+                fx: c.fx.or(c.fy),
+                hfov_deg: c.hfov_deg,
+                priors: config.ranging.class_heights.clone(),
+                min_objects: SELFCAL_MIN_OBJECTS,
+            })
+        });
         let ranger = Ranger::new(&config.ranging, camera, depth.kind())?;
         if config.darf.enabled && !detector.input_shape().is_dynamic() {
             tracing::warn!(
@@ -334,7 +377,7 @@ impl Pipeline {
         }
         Ok(Pipeline {
             depth: DepthStage::new(depth),
-            detect: DetectStage { detector, filter: DarfFilter::new(config.darf.clone()), ranger, config: config.clone() },
+            detect: DetectStage { detector, filter: DarfFilter::new(config.darf.clone()), ranger, selfcal, config: config.clone() },
         })
     }
 
@@ -349,6 +392,11 @@ impl Pipeline {
 
     pub fn ranger(&self) -> &Ranger {
         self.detect.ranger()
+    }
+
+    /// See [`DetectStage::camera_estimate`].
+    pub fn camera_estimate(&self) -> Option<&CameraEstimate> {
+        self.detect.camera_estimate()
     }
 
     pub fn detector(&mut self) -> &mut dyn Detector {

@@ -106,6 +106,11 @@ impl StreamPipeline {
         self.detect.config()
     }
 
+    /// The camera self-calibration has so far, where it runs.
+    pub fn camera_estimate(&self) -> Option<&crate::ranging::selfcal::CameraEstimate> {
+        self.detect.camera_estimate()
+    }
+
     /// Sets the camera ranging uses from the next frame on.
     pub fn set_camera(&mut self, camera: Option<crate::ranging::camera::Camera>) -> Result<()> {
         self.detect.set_camera(camera)

@@ -86,8 +86,17 @@ pub struct Server {
 
 impl Server {
     /// Loads the models into `settings.workers` workers; fails if any worker cannot load them.
-    pub fn start(config: Config, settings: Settings) -> Result<Server, ServerError> {
+    pub fn start(mut config: Config, settings: Settings) -> Result<Server, ServerError> {
         config.validate()?;
+        // Frames from every client pass through every worker: one self-calibration would mix
+        // their cameras, so the server ranges with the configured camera or none.
+        let auto = config.camera.as_ref().is_none_or(|c| c.mode == darf_core::ranging::camera::CameraMode::Auto);
+        if auto {
+            if config.camera.is_some() {
+                tracing::warn!("[camera] mode = \"auto\" is not used by the server: its workers see every client's frames");
+            }
+            config.camera = Some(darf_core::ranging::camera::CameraConfig { mode: darf_core::ranging::camera::CameraMode::Off, ..Default::default() });
+        }
         let metrics = Metrics::new()?;
         let scheduler = Arc::new(Scheduler::default());
         let limits = FrameLimits { max_pixels: settings.max_pixels };

@@ -20,6 +20,7 @@ use crate::input::read_image;
 use crate::output::FrameResult;
 use crate::pipeline::{FrameOptions, Pipeline};
 use crate::ranging::camera::Camera;
+use crate::ranging::selfcal::CameraEstimate;
 use crate::ranging::{ObjectStatistic, Ranger, RangingConfig, RangingMethod};
 use crate::roi::detect_full;
 use kitti::{is_evaluated, match_detections, read_labels, Dataset};
@@ -84,6 +85,9 @@ pub struct EvalReport {
     /// Per method, matched objects it gave no distance for.
     #[serde(skip)]
     pub missing: BTreeMap<String, usize>,
+    /// With [`EvalOptions::self_calibrate`]: the camera found against the dataset's.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub camera: Option<CameraCheck>,
 }
 
 /// One labelled object matched to a detection, with every method's distance.
@@ -110,12 +114,30 @@ pub struct EvalOptions {
     pub min_iou: f32,
     /// Evaluate only the first this many frames.
     pub max_frames: Option<usize>,
+    /// Hide the calibration files from the pipeline: a first pass over the frames
+    /// self-calibrates the camera (no labels used), the second ranges with that camera.
+    pub self_calibrate: bool,
 }
 
 impl Default for EvalOptions {
     fn default() -> Self {
-        EvalOptions { camera_height_m: 1.65, min_iou: 0.5, max_frames: None }
+        EvalOptions { camera_height_m: 1.65, min_iou: 0.5, max_frames: None, self_calibrate: false }
     }
+}
+
+/// The self-calibrated camera against the dataset's own.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CameraCheck {
+    pub estimate: CameraEstimate,
+    /// The first frame's `P2` focal length and principal point, and the rig's height.
+    pub true_fx: f64,
+    pub true_cy: f64,
+    pub true_height_m: f64,
+    /// `|estimate − truth| / truth` of the height.
+    pub height_error_rel: f64,
+    /// The horizon's error as a pitch angle, degrees: KITTI's rectified camera is level, so its
+    /// horizon is the row `cy`; the estimate's horizon row against it, over the focal length.
+    pub horizon_error_deg: f64,
 }
 
 /// A method as named in reports: `fused`, or `fused/box-blend` for the thesis's box statistic.
@@ -166,13 +188,24 @@ pub fn evaluate_kitti(
         rangers.push((name.clone(), Ranger::new(config, Some(placeholder), kind)?));
     }
     let stems: Vec<&String> = dataset.stems.iter().take(options.max_frames.unwrap_or(usize::MAX)).collect();
+    let camera_check = if options.self_calibrate { Some(self_calibrate(pipeline, dataset, &stems, options, &mut progress)?) } else { None };
+    let fixed_camera = camera_check.as_ref().and_then(|c| c.estimate.camera());
+    if options.self_calibrate {
+        pipeline.set_camera(fixed_camera)?;
+    }
     let (mut n_labels, mut n_matched, mut in_roi, mut fallbacks) = (0usize, 0usize, 0usize, 0usize);
     let mut objects = Vec::new();
     let mut default_method = String::new();
     for (i, stem) in stems.iter().enumerate() {
         progress(i, stems.len(), stem);
-        let camera = Camera::from_kitti_calib(&dataset.calib_path(stem), options.camera_height_m)?;
-        pipeline.set_camera(Some(camera))?;
+        let camera = match (options.self_calibrate, fixed_camera) {
+            (false, _) => {
+                let camera = Camera::from_kitti_calib(&dataset.calib_path(stem), options.camera_height_m)?;
+                pipeline.set_camera(Some(camera))?;
+                Some(camera)
+            }
+            (true, camera) => camera,
+        };
         let frame = read_image(&dataset.image_path(stem))?;
         let out = pipeline.process_with_maps(&frame, i as u64, stem)?;
         let depth = out.depth.clone().ok_or_else(|| Error::Config(format!("{stem}: the pipeline gave no depth map")))?;
@@ -194,6 +227,12 @@ pub fn evaluate_kitti(
         n_matched += matches.len();
         let mut per_method = Vec::new();
         for (name, ranger) in &mut rangers {
+            // Without a camera (self-calibration did not converge) the road-plane methods have
+            // no distances.
+            let Some(camera) = camera else {
+                per_method.push((name.clone(), vec![crate::ranging::Range { relative_depth: f32::NAN, distance_m: None, centre_offset_m: 0.0 }; boxes.len()]));
+                continue;
+            };
             ranger.set_camera(Some(camera))?;
             let ranged = ranger.range_frame(&depth, &boxes);
             if name == "fused" && ranged.info.fallback_from.is_some() {
@@ -243,8 +282,39 @@ pub fn evaluate_kitti(
         n_labels,
         fused_fallbacks: fallbacks,
         missing,
+        camera: camera_check,
     };
     Ok((report, objects))
+}
+
+/// The first pass of a self-calibrated evaluation: every frame through the pipeline without a
+/// camera; the estimate it ends with, against the first frame's `P2`.
+fn self_calibrate(
+    pipeline: &mut Pipeline,
+    dataset: &Dataset,
+    stems: &[&String],
+    options: &EvalOptions,
+    progress: &mut impl FnMut(usize, usize, &str),
+) -> Result<CameraCheck> {
+    for (i, stem) in stems.iter().enumerate() {
+        progress(i, stems.len(), stem);
+        let frame = read_image(&dataset.image_path(stem))?;
+        pipeline.process(&frame, i as u64, stem)?;
+    }
+    let estimate = pipeline.camera_estimate().cloned().ok_or_else(|| {
+        Error::Config("self-calibration needs the pipeline without a configured camera ([camera] mode = \"auto\")".into())
+    })?;
+    let first = stems.first().ok_or_else(|| Error::Config("no frames to evaluate".into()))?;
+    let [fx, _, _, cy] = kitti::read_calib(&dataset.calib_path(first))?.p2_intrinsics();
+    let truth_h = options.camera_height_m;
+    Ok(CameraCheck {
+        true_fx: fx,
+        true_cy: cy,
+        true_height_m: truth_h,
+        height_error_rel: (estimate.height_m - truth_h).abs() / truth_h,
+        horizon_error_deg: ((estimate.horizon_y - cy) / fx).atan().to_degrees().abs(),
+        estimate,
+    })
 }
 
 /// A sequence run through the pipeline under its schedule, with what it cost.
@@ -357,6 +427,28 @@ impl EvalReport {
             out.push('\n');
         }
         out.push_str("* the default method. The thesis's own figure, for context: 12.65 % at 2–5 m on its data.\n");
+        if let Some(c) = &self.camera {
+            let e = &c.estimate;
+            out.push_str(&format!(
+                "self-calibrated camera ({}, {} of {} objects): height {:.2} ± {:.2} m (true {:.2}: {:.1} % off), horizon row {:.1} ± {:.1} (true {:.1}: {:.2}° off), pitch {:.2}°, roll {:.2}°, fx {:.0} (true {:.0}){}\n",
+                if e.converged { "converged" } else { "not converged" },
+                e.objects,
+                e.objects_seen,
+                e.height_m,
+                e.height_sigma_m,
+                c.true_height_m,
+                c.height_error_rel * 100.0,
+                e.horizon_y,
+                e.horizon_sigma_px,
+                c.true_cy,
+                c.horizon_error_deg,
+                e.pitch_deg,
+                e.roll_deg,
+                e.fx,
+                c.true_fx,
+                e.reason.as_deref().map(|r| format!(": {r}")).unwrap_or_default(),
+            ));
+        }
         out
     }
 }
@@ -388,6 +480,7 @@ mod tests {
             n_labels: 2,
             fused_fallbacks: 0,
             missing: BTreeMap::new(),
+            camera: None,
         };
         let v = serde_json::to_value(&report).unwrap();
         let mut keys: Vec<&str> = v.as_object().unwrap().keys().map(|k| k.as_str()).collect();

@@ -15,6 +15,13 @@ use crate::error::{Error, Result};
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct CameraConfig {
+    /// `given`: the values below; `auto`: estimated from the video itself (the default without
+    /// a `[camera]` section; fx or fy given here are kept, see [`super::selfcal`]); `off`: no
+    /// camera, so no road-plane ranging.
+    pub mode: CameraMode,
+    /// For `auto` without fx: the horizontal field of view, degrees. 81.4° is the camera the
+    /// shipped depth nets were trained on (KITTI's, 721 px over 1242), so their metres agree.
+    pub hfov_deg: f64,
     /// A KITTI object calibration file; its `P2` gives fx, fy, cx, cy.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub kitti_calib: Option<PathBuf>,
@@ -36,8 +43,35 @@ pub struct CameraConfig {
 
 impl Default for CameraConfig {
     fn default() -> Self {
-        CameraConfig { kitti_calib: None, fx: None, fy: None, cx: None, cy: None, height_m: 1.65, pitch_deg: 0.0, roll_deg: 0.0 }
+        CameraConfig {
+            mode: CameraMode::Given,
+            hfov_deg: DEFAULT_HFOV_DEG,
+            kitti_calib: None,
+            fx: None,
+            fy: None,
+            cx: None,
+            cy: None,
+            height_m: 1.65,
+            pitch_deg: 0.0,
+            roll_deg: 0.0,
+        }
     }
+}
+
+/// The field of view self-calibration assumes without a focal length, degrees.
+pub const DEFAULT_HFOV_DEG: f64 = 81.4;
+
+/// Where the camera comes from.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum CameraMode {
+    /// The configured values.
+    #[default]
+    Given,
+    /// Estimated from the frames ([`super::selfcal`]).
+    Auto,
+    /// None.
+    Off,
 }
 
 impl CameraConfig {

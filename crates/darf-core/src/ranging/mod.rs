@@ -9,6 +9,7 @@ pub mod calibrate;
 pub mod camera;
 mod model;
 pub mod roadscale;
+pub mod selfcal;
 
 use crate::depth::{DepthKind, DepthMap};
 use crate::error::{Error, Result};
@@ -119,6 +120,11 @@ pub struct RangingConfig {
     pub to_centre: bool,
     /// The `fused` method's road-plane fit.
     pub road_fit: RoadFitConfig,
+    /// Real heights of the classes that stand on the road, for self-calibration: a custom
+    /// detector's classes (a rickshaw, a CNG) get their own here, beside the defaults
+    /// ([`selfcal::default_height_priors`]), which a class named again replaces.
+    #[serde(deserialize_with = "selfcal::with_default_priors")]
+    pub class_heights: std::collections::BTreeMap<String, selfcal::HeightPrior>,
 }
 
 impl Default for RangingConfig {
@@ -131,6 +137,7 @@ impl Default for RangingConfig {
             statistic: ObjectStatistic::ObjectPixels,
             to_centre: true,
             road_fit: RoadFitConfig::default(),
+            class_heights: selfcal::default_height_priors(),
         }
     }
 }
@@ -151,6 +158,9 @@ pub struct RangingInfo {
     /// The `fused` method's road-plane fit on this frame.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub road_fit: Option<RoadFit>,
+    /// The camera self-calibration has so far, where it runs (`[camera] mode = "auto"`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub camera: Option<selfcal::CameraEstimate>,
 }
 
 /// Turns detections into relative depths and metres.
@@ -308,7 +318,10 @@ impl Ranger {
             RangingMethod::DepthMetric | RangingMethod::Fused => (None, Some(self.statistic.as_str().to_owned())),
             _ => (None, None),
         };
-        FrameRanging { ranges, info: RangingInfo { method: method.as_str().to_owned(), model, statistic, fallback_from, road_fit: fit } }
+        FrameRanging {
+            ranges,
+            info: RangingInfo { method: method.as_str().to_owned(), model, statistic, fallback_from, road_fit: fit, camera: None },
+        }
     }
 
     /// The ranging info without a frame, for reports.
@@ -318,7 +331,7 @@ impl Ranger {
             RangingMethod::Calibrated => self.calibration.as_ref().map(|c| c.model.as_str().to_owned()),
             _ => None,
         };
-        RangingInfo { method: self.method.as_str().to_owned(), model, statistic: None, fallback_from: None, road_fit: None }
+        RangingInfo { method: self.method.as_str().to_owned(), model, statistic: None, fallback_from: None, road_fit: None, camera: None }
     }
 
     fn distance(
