@@ -40,9 +40,9 @@ components:
       properties:
         error:
           type: string
-          description: Stable code (`bad_message` only on a stream).
+          description: Stable code (`bad_message` and `bad_timestamp` only on a stream; `bad_timestamp` is a frame whose `timestamp_ms` does not come after the previous frame's).
           enum: [bad_request, bad_image, image_too_large, payload_too_large, unsupported_media_type, unauthorized,
-                 timeout, busy, shutting_down, not_ready, not_found, method_not_allowed, not_websocket, internal, bad_message]
+                 timeout, busy, shutting_down, not_ready, not_found, method_not_allowed, not_websocket, internal, bad_message, bad_timestamp]
         detail: { type: string, description: What was wrong, in words. }
     FrameResult:
       description: One frame's result; the full schema is `schema/frame.schema.json` ($defs/result) in the repository.

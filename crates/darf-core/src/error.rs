@@ -33,6 +33,10 @@ pub enum Error {
     #[error("configuration: {0}")]
     Config(String),
 
+    /// A stream frame whose time does not come after the previous frame's.
+    #[error("frame {source_name}: {detail}")]
+    Timestamp { source_name: String, detail: String },
+
     /// A line of a data file (labels, calibration, samples) is malformed.
     #[error("{path}:{line}: {detail}")]
     Parse { path: PathBuf, line: usize, detail: String },

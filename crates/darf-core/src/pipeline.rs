@@ -432,6 +432,7 @@ impl Pipeline {
         options: &FrameOptions,
         schedule: &mut Scheduler,
     ) -> Result<FrameOutput> {
+        schedule.check_time(t, source)?;
         let depth = if schedule.wants_depth(t, frame) { ScheduledDepth::Own(self.depth.run(frame, source)?) } else { ScheduledDepth::None };
         self.detect.run_scheduled(frame, depth, index, t, source, options, schedule)
     }

@@ -118,6 +118,7 @@ impl StreamPipeline {
 
     /// Processes the stream's next frame, at `t` seconds.
     pub fn process(&mut self, frame: &RgbImage, index: u64, t: f64, source: &str, options: &FrameOptions) -> Result<FrameOutput> {
+        self.schedule.check_time(t, source)?;
         let earlier = match &mut self.depth {
             Depth::Beside(thread) => thread.arrived(t, &mut self.schedule),
             Depth::Inline(_) => None,

@@ -70,6 +70,8 @@ pub enum FrameError {
     TooLarge(String),
     /// The request's options were refused by the pipeline.
     BadOptions(String),
+    /// A stream frame's timestamp does not come after the previous frame's.
+    BadTimestamp(String),
     /// The pipeline failed on a valid image.
     Internal(String),
 }
@@ -80,13 +82,16 @@ impl FrameError {
             FrameError::BadImage(d) => ErrorBody { error: "bad_image", detail: d.clone() },
             FrameError::TooLarge(d) => ErrorBody { error: "image_too_large", detail: d.clone() },
             FrameError::BadOptions(d) => ErrorBody { error: "bad_request", detail: d.clone() },
+            FrameError::BadTimestamp(d) => ErrorBody { error: "bad_timestamp", detail: d.clone() },
             FrameError::Internal(d) => ErrorBody { error: "internal", detail: d.clone() },
         }
     }
 
     pub fn status(&self) -> StatusCode {
         match self {
-            FrameError::BadImage(_) | FrameError::TooLarge(_) | FrameError::BadOptions(_) => StatusCode::BAD_REQUEST,
+            FrameError::BadImage(_) | FrameError::TooLarge(_) | FrameError::BadOptions(_) | FrameError::BadTimestamp(_) => {
+                StatusCode::BAD_REQUEST
+            }
             FrameError::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
         }
     }

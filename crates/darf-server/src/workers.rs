@@ -279,6 +279,7 @@ fn process(
     let output = output.map_err(|e| match e {
         darf_core::Error::Image { .. } => FrameError::BadImage(e.to_string()),
         darf_core::Error::Config(_) => FrameError::BadOptions(e.to_string()),
+        darf_core::Error::Timestamp { .. } => FrameError::BadTimestamp(e.to_string()),
         other => FrameError::Internal(other.to_string()),
     })?;
     let t = &output.result.timings_ms;

@@ -130,11 +130,23 @@ async fn bad_messages_get_errors_and_the_stream_stays_open() {
         assert!(msg["detail"].as_str().is_some_and(|d| d.contains(detail)), "{msg}");
     }
     // Still open, still working; a frame without a text message gets its sequence number as id.
-    ws.send(Message::Binary(good.into())).await.expect("send");
+    ws.send(Message::Binary(good.clone().into())).await.expect("send");
     let msg = next(&mut ws).await;
     assert_eq!(msg["type"], "result", "{msg}");
     assert_eq!(msg["id"], 4, "{msg}");
     assert!(msg["timestamp_ms"].is_null());
+
+    // A frame whose time does not come after the last one's gets an error, and the next does not.
+    for (id, ms, want) in [("t1", 1e6, "result"), ("t1-again", 1e6, "bad_timestamp"), ("t0", 5e5, "bad_timestamp"), ("t2", 1.1e6, "result")] {
+        ws.send(Message::Text(format!(r#"{{"id": "{id}", "timestamp_ms": {ms}}}"#).into())).await.expect("send");
+        ws.send(Message::Binary(good.clone().into())).await.expect("send");
+        let msg = next(&mut ws).await;
+        let got = if msg["type"] == "result" { "result" } else { msg["error"].as_str().unwrap_or("?") };
+        assert_eq!((msg["id"].as_str(), got), (Some(id), want), "{msg}");
+        if want == "bad_timestamp" {
+            assert!(msg["detail"].as_str().is_some_and(|d| d.contains("does not come after")), "{msg}");
+        }
+    }
 
     // Oversized messages close this stream only.
     let huge = vec![0u8; 17 * 1024 * 1024];

@@ -254,6 +254,8 @@ pub struct Scheduler {
     wants_depth: bool,
     /// A depth pass computing beside the frames ([`depth_sent`](Self::depth_sent)).
     late: Option<LateDepth>,
+    /// The time of the last frame finished, s.
+    last_t: Option<f64>,
     counts: ScheduleCounts,
 }
 
@@ -298,6 +300,7 @@ impl Scheduler {
             jump: false,
             wants_depth: false,
             late: None,
+            last_t: None,
             counts: ScheduleCounts::default(),
         }
     }
@@ -312,6 +315,20 @@ impl Scheduler {
 
     pub fn tracker(&self) -> &Tracker {
         &self.tracker
+    }
+
+    /// Refuses a frame whose time `t` (s) is not finite or does not come after the last
+    /// frame's: speeds and times to collision are per second, and a step of zero or less would
+    /// invent them. The frame gets an error; the stream goes on from the last good frame.
+    pub fn check_time(&self, t: f64, source: &str) -> Result<()> {
+        let detail = match self.last_t {
+            _ if !t.is_finite() => format!("timestamp {t} is not a number"),
+            Some(last) if t <= last => {
+                format!("timestamp {:.3} ms does not come after the previous frame's {:.3} ms", t * 1e3, last * 1e3)
+            }
+            _ => return Ok(()),
+        };
+        Err(Error::Timestamp { source_name: source.to_owned(), detail })
     }
 
     /// First step of a frame at `t` seconds: whether the depth net runs on it.
@@ -330,9 +347,7 @@ impl Scheduler {
                     return false;
                 }
                 let early = (self.jump || self.wants_depth) && since(self.last_depth_s) >= self.config.early_depth_gap_ms;
-                // Time going backwards (a new clock) restarts the cadence.
-                let backwards = self.last_depth_s.is_some_and(|l| t < l);
-                since(self.last_depth_s) >= self.config.depth_interval_ms - CADENCE_SLACK_MS || early || backwards
+                since(self.last_depth_s) >= self.config.depth_interval_ms - CADENCE_SLACK_MS || early
             }
         };
         if depth {
@@ -470,6 +485,7 @@ impl Scheduler {
     /// `searched` is) and appends the coasting tracks. A confirmed track still without a
     /// distance asks for an early depth pass.
     pub fn finish(&mut self, result: &mut FrameResult, t: f64, searched: &Roi, class_names: &[String], camera: Option<&Camera>) {
+        self.last_t = Some(t);
         let ran = result.ran;
         let c = &mut self.counts;
         c.frames += 1;
@@ -514,5 +530,6 @@ impl Scheduler {
         self.jump = false;
         self.wants_depth = false;
         self.late = None;
+        self.last_t = None;
     }
 }

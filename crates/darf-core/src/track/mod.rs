@@ -80,6 +80,13 @@ pub struct TrackerConfig {
     pub match_iou: f32,
     /// Least IoU in the second, low-confidence pass: stricter, as those detections are less sure.
     pub low_match_iou: f32,
+    /// A detection whose measured distance differs from a track's by more than this factor
+    /// (either way) is not that track's object, however well the boxes overlap (a car passing
+    /// in front of a van far behind it); 0 turns the gate off. Monocular readings of a partly
+    /// hidden object can be off by twice: on KITTI 0000 a gate of 1.56 (the second δ threshold
+    /// of depth evaluation) or 1.95 split true tracks on the second half (MOTA 63.1 → 61.0),
+    /// 2.5 split none.
+    pub match_distance_ratio: f32,
     /// Consecutive matched frames a new track needs before it is confirmed and reported.
     pub min_hits: u32,
     /// A confirmed track survives up to this many frames in a row without a match...
@@ -123,6 +130,7 @@ impl Default for TrackerConfig {
             new_track_confidence: 0.6,
             match_iou: 0.2,
             low_match_iou: 0.5,
+            match_distance_ratio: 2.5,
             min_hits: 3,
             max_misses: 30,
             max_age_s: 1.0,
@@ -183,6 +191,7 @@ impl TrackerConfig {
             ("min_closing_speed_mps", self.min_closing_speed_mps),
             ("min_expansion_rate", self.min_expansion_rate),
             ("pitch_sigma_deg", self.pitch_sigma_deg),
+            ("match_distance_ratio", self.match_distance_ratio),
             ("range_gate_sigma", self.range_gate_sigma),
         ] {
             if !(v.is_finite() && v >= 0.0) {
@@ -663,7 +672,14 @@ impl Tracker {
             let pairs = assign::assign(track_ids.len(), det_ids.len(), |r, c| {
                 let (t, d) = (track_ids[r], &detections[det_ids[c]]);
                 let iou = predicted[t].iou(&d.bbox);
-                (tracks[t].class_id == d.class_id && iou >= min_iou).then_some(iou)
+                let near = |z: f32| z.is_finite() && z > 0.0;
+                let same_distance = match (tracks[t].range.as_ref().map(|r| r.distance() as f32), d.distance_m) {
+                    (Some(zt), Some(zd)) if config.match_distance_ratio > 1.0 && near(zt) && near(zd) => {
+                        (zd / zt).max(zt / zd) <= config.match_distance_ratio
+                    }
+                    _ => true,
+                };
+                (tracks[t].class_id == d.class_id && iou >= min_iou && same_distance).then_some(iou)
             });
             pairs.into_iter().map(|(r, c)| (track_ids[r], det_ids[c])).collect()
         };
@@ -1191,6 +1207,26 @@ mod tests {
                 assert_eq!(*first.get_or_insert(ids), ids, "frame {k}");
             }
         }
+    }
+
+    #[test]
+    fn a_detection_at_another_distance_does_not_take_the_track() {
+        // A van at 12 m tracked; then, in the same place, a car ranged at 36 m (the van left and
+        // a farther car shows through): a new object, not the van's track.
+        let mut tracker = Tracker::new(TrackerConfig::default());
+        let mut van_id = None;
+        for k in 0..5 {
+            van_id = tracker.update(k as f64 / FPS, &[car(600.0, 300.0, 90.0, 0.9, Some(12.0))])[0].map(|i| i.track_id).or(van_id);
+        }
+        let out = tracker.update(0.5, &[car(600.0, 300.0, 90.0, 0.9, Some(36.0))]);
+        assert!(out[0].is_none_or(|i| Some(i.track_id) != van_id), "{out:?}");
+        // Without the gate it would have.
+        let config = TrackerConfig { match_distance_ratio: 0.0, ..TrackerConfig::default() };
+        let mut tracker = Tracker::new(config);
+        for k in 0..5 {
+            tracker.update(k as f64 / FPS, &[car(600.0, 300.0, 90.0, 0.9, Some(12.0))]);
+        }
+        assert!(tracker.update(0.5, &[car(600.0, 300.0, 90.0, 0.9, Some(36.0))])[0].is_some());
     }
 
     #[test]
