@@ -196,3 +196,25 @@ fn through_another_lens_the_height_and_horizon_hold_and_a_known_focal_ranges_it(
     let median = report.methods["fused"].overall.abs_rel_median.unwrap();
     assert!(median <= 0.10, "fused median {median} through the longer lens");
 }
+
+#[test]
+fn the_box_size_is_a_third_cue_and_fused_weighs_it_by_measured_errors() {
+    let mut pipeline = Pipeline::new(&config()).unwrap();
+    let (report, _) = evaluate_kitti(&mut pipeline, &Dataset::open(&data("kitti")).unwrap(), &EvalOptions::default(), |_, _, _| {}).unwrap();
+    let median = |name: &str| report.methods[name].overall.abs_rel_median.unwrap();
+    let bin = |name: &str, b: &str| report.methods[name].bins[b].abs_rel_median.unwrap();
+    // Size alone: fy·H/h with the class's height.
+    assert!(report.methods["size"].overall.n >= 100 && median("size") <= 0.10, "size median {}", median("size"));
+    // It errs least far away, where the depth net errs most: fused, weighing both, beats either.
+    assert!(bin("size", "40+") < bin("depth-metric", "40+"), "{report:?}");
+    assert!(median("fused") < median("depth-metric") && median("fused") < median("size"), "{} {} {}", median("fused"), median("depth-metric"), median("size"));
+
+    // Each detection says how sure its distance is.
+    let frame = darf_core::input::read_image(&data("kitti/image_2/000003.png")).unwrap();
+    pipeline.set_camera(Some(Camera::from_kitti_calib(&data("kitti/calib/000003.txt"), 1.65).unwrap())).unwrap();
+    let out = pipeline.process(&frame, 0, "000003.png").unwrap();
+    for d in out.detections.iter().filter(|d| d.distance_m.is_some()) {
+        let (z, s) = (d.distance_m.unwrap(), d.distance_sigma_m.expect("a sigma with every metric distance"));
+        assert!(s > 0.0 && s < 0.5 * z, "{} at {z} ± {s} m", d.class);
+    }
+}

@@ -72,6 +72,7 @@ components:
               relative_depth: { type: [number, "null"], description: "Null on stream frames without depth." }
               distance_m: { type: [number, "null"], description: "Metres from the camera, smoothed along the track when tracked (else the frame's own, `distance_raw_m`)." }
               distance_raw_m: { type: [number, "null"], description: "This frame's own distance, before smoothing: from the depth map, or on a stream frame without depth the one the track's box scale carries; null for predicted boxes." }
+              distance_sigma_m: { type: number, minimum: 0, description: "One sigma of `distance_raw_m`, m, from the ranging method's error measured at that distance; absent for relative-depth methods and on frames without depth." }
               track_id: { type: [integer, "null"], minimum: 1, description: "Stream only: from 1 in each stream, stable for the object's life and never reused within the stream; null until the track is confirmed, with --no-track, and always for /v1/detect." }
               closing_speed_mps: { type: [number, "null"], description: "Speed towards the camera, m/s, positive when approaching; null when not tracked." }
               ttc_s: { type: [number, "null"], description: "Time to collision, s, only while closing; null otherwise." }

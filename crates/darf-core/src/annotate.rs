@@ -150,6 +150,7 @@ mod tests {
             relative_depth: 0.3,
             distance_m: Some(12.34),
             distance_raw_m: Some(12.5),
+            distance_sigma_m: None,
             track_id,
             closing_speed_mps: ttc_s.map(|t| 12.34 / t),
             ttc_s,

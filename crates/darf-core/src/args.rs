@@ -42,7 +42,7 @@ pub struct ModelArgs {
     #[arg(long, value_name = "P")]
     pub conf: Option<f32>,
 
-    /// Ranging method: auto, thesis, calibrated, depth-metric, ground-plane, fused.
+    /// Ranging method: auto, thesis, calibrated, depth-metric, ground-plane, fused, size.
     #[arg(long, value_name = "METHOD")]
     pub ranging: Option<RangingMethod>,
 

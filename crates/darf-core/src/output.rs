@@ -83,6 +83,11 @@ pub struct RangedDetection {
     /// This frame's own distance, before smoothing along the track.
     #[serde(default)]
     pub distance_raw_m: Option<f32>,
+    /// One sigma of `distance_raw_m`, m, from the ranging method's error measured at that
+    /// distance (`fused` weighs the depth map and the box's size by theirs); null for the
+    /// relative-depth methods and on frames without depth.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub distance_sigma_m: Option<f32>,
     /// Stable within a stream, never reused; null while not (yet) tracked.
     #[serde(default)]
     pub track_id: Option<u64>,

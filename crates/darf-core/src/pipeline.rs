@@ -252,15 +252,15 @@ impl DetectStage {
         let (ranges, mut info) = match &fresh {
             Some(d) => {
                 let ranging = self.ranger.range_frame(d, &objects);
-                (ranging.ranges.into_iter().map(|r| (r.relative_depth, r.distance_m, r.centre_offset_m)).collect(), ranging.info)
+                (ranging.ranges.into_iter().map(|r| (r.relative_depth, r.distance_m, r.centre_offset_m, r.sigma_m)).collect(), ranging.info)
             }
-            None => (vec![(f32::NAN, None, 0.0); detections.len()], self.ranger.info()),
+            None => (vec![(f32::NAN, None, 0.0, None); detections.len()], self.ranger.info()),
         };
         info.camera = estimate;
         let detections = detections
             .into_iter()
             .zip(ranges)
-            .map(|(d, (relative_depth, distance_m, centre_offset_m))| RangedDetection {
+            .map(|(d, (relative_depth, distance_m, centre_offset_m, distance_sigma_m))| RangedDetection {
                 class_id: d.class_id,
                 class: d.class,
                 confidence: d.confidence,
@@ -268,6 +268,7 @@ impl DetectStage {
                 relative_depth,
                 distance_m,
                 distance_raw_m: distance_m,
+                distance_sigma_m,
                 track_id: None,
                 closing_speed_mps: None,
                 ttc_s: None,

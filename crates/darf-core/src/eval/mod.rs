@@ -230,7 +230,7 @@ pub fn evaluate_kitti(
             // Without a camera (self-calibration did not converge) the road-plane methods have
             // no distances.
             let Some(camera) = camera else {
-                per_method.push((name.clone(), vec![crate::ranging::Range { relative_depth: f32::NAN, distance_m: None, centre_offset_m: 0.0 }; boxes.len()]));
+                per_method.push((name.clone(), vec![crate::ranging::Range { relative_depth: f32::NAN, distance_m: None, centre_offset_m: 0.0, sigma_m: None }; boxes.len()]));
                 continue;
             };
             ranger.set_camera(Some(camera))?;

@@ -36,16 +36,20 @@ pub enum RangingMethod {
     GroundPlane,
     /// The depth map put in metres by its per-frame fit to the road plane (needs a camera).
     Fused,
+    /// The class's real height over the box's, `Z = fy · H / h` (needs the camera's focal length
+    /// and a class height prior, `class_heights`; a box cut at the top or bottom has none).
+    Size,
 }
 
 impl RangingMethod {
     /// Every method that names one way of ranging (all but `auto`).
-    pub const CONCRETE: [RangingMethod; 5] = [
+    pub const CONCRETE: [RangingMethod; 6] = [
         RangingMethod::Thesis,
         RangingMethod::Calibrated,
         RangingMethod::DepthMetric,
         RangingMethod::GroundPlane,
         RangingMethod::Fused,
+        RangingMethod::Size,
     ];
 
     pub fn as_str(&self) -> &'static str {
@@ -56,6 +60,7 @@ impl RangingMethod {
             RangingMethod::DepthMetric => "depth-metric",
             RangingMethod::GroundPlane => "ground-plane",
             RangingMethod::Fused => "fused",
+            RangingMethod::Size => "size",
         }
     }
 }
@@ -71,7 +76,7 @@ impl FromStr for RangingMethod {
     fn from_str(s: &str) -> Result<Self> {
         std::iter::once(RangingMethod::Auto).chain(RangingMethod::CONCRETE).find(|m| m.as_str() == s).ok_or_else(|| {
             Error::Config(format!(
-                "unknown ranging method `{s}` (known: auto, thesis, calibrated, depth-metric, ground-plane, fused)"
+                "unknown ranging method `{s}` (known: auto, thesis, calibrated, depth-metric, ground-plane, fused, size)"
             ))
         })
     }
@@ -176,6 +181,7 @@ pub struct Ranger {
     statistic: ObjectStatistic,
     to_centre: bool,
     road_fit: RoadFitConfig,
+    class_heights: std::collections::BTreeMap<String, selfcal::HeightPrior>,
 }
 
 /// The ranging of one object.
@@ -188,9 +194,34 @@ pub struct Range {
     /// The part of `distance_m` that steps from the visible surface to the object's centre
     /// (`to_centre`), m.
     pub centre_offset_m: f32,
+    /// One sigma of `distance_m`, m, from the method's measured error at that distance
+    /// ([`error_rel`]); `None` for the relative-depth methods.
+    pub sigma_m: Option<f32>,
 }
 
-/// The ranging of one frame's objects.
+/// Median relative error `|d − Z| / Z` of a method by true distance (0–10, 10–20, 20–40, 40+ m),
+/// measured by `darf-cli eval kitti ../shared/data/kitti` (RT-MonoDepth-S int8, 27 frames, 122
+/// objects): each method errs in its own way with distance, and `fused` weighs the depth map
+/// against the box's size by them.
+const ERROR_CURVES: [(RangingMethod, [f64; 4]); 4] = [
+    (RangingMethod::DepthMetric, [0.081, 0.028, 0.096, 0.221]),
+    (RangingMethod::Fused, [0.075, 0.028, 0.085, 0.178]),
+    (RangingMethod::GroundPlane, [0.140, 0.050, 0.115, 0.236]),
+    (RangingMethod::Size, [0.130, 0.039, 0.073, 0.092]),
+];
+
+/// One sigma of `method`'s relative error at `z` metres: the measured median over 0.6745 (a
+/// median absolute error is that many sigmas of a normal error); `None` where not measured.
+pub fn error_rel(method: RangingMethod, z: f64) -> Option<f64> {
+    let (_, curve) = ERROR_CURVES.iter().find(|(m, _)| *m == method)?;
+    let bin = match z {
+        z if z < 10.0 => 0,
+        z if z < 20.0 => 1,
+        z if z < 40.0 => 2,
+        _ => 3,
+    };
+    Some(curve[bin] / 0.6745)
+}
 #[derive(Debug, Clone, PartialEq)]
 pub struct FrameRanging {
     /// One per object, in the order given.
@@ -233,6 +264,7 @@ impl Ranger {
             statistic: config.statistic,
             to_centre: config.to_centre,
             road_fit: config.road_fit.clone(),
+            class_heights: config.class_heights.clone(),
         })
     }
 
@@ -246,7 +278,7 @@ impl Ranger {
                     "ranging method `depth-metric` needs a metric depth net; this one gives relative inverse depth".into(),
                 ))
             }
-            (m @ (RangingMethod::GroundPlane | RangingMethod::Fused), _) if !has_camera => {
+            (m @ (RangingMethod::GroundPlane | RangingMethod::Fused | RangingMethod::Size), _) if !has_camera => {
                 return Err(Error::Config(format!(
                     "ranging method `{m}` needs the camera: set [camera] (fx, fy, cx, cy or kitti_calib, and height_m)"
                 )))
@@ -303,13 +335,25 @@ impl Ranger {
                 let mut values = box_values(&depth.data, depth.width, depth.height, &bbox);
                 values.iter_mut().for_each(|v| *v = scale.apply(*v));
                 let relative = blend(values);
-                let (distance_m, centre_offset_m) =
-                    self.distance(method, depth, relative, class, &bbox, fit.as_ref()).map_or((None, 0.0), |(d, o)| (Some(d), o));
-                Range {
-                    relative_depth: relative.unwrap_or(f32::NAN),
-                    distance_m: distance_m.filter(|d| d.is_finite() && *d > 0.0),
-                    centre_offset_m,
-                }
+                let usable = |r: Option<(f32, f32)>| r.filter(|(d, _)| d.is_finite() && *d > 0.0);
+                let own = usable(self.distance(method, depth, relative, class, &bbox, fit.as_ref()));
+                let sigma = |m: RangingMethod, d: f32| error_rel(m, f64::from(d)).map(|s| s * f64::from(d));
+                // `fused` also weighs the box's size where the class has a height prior: the
+                // depth map errs less near, the size far.
+                let size = if method == RangingMethod::Fused { usable(self.distance(RangingMethod::Size, depth, None, class, &bbox, None)) } else { None };
+                let (distance_m, centre_offset_m, sigma_m) = match (own, size) {
+                    (Some((d, o)), Some((ds, _))) => match (sigma(method, d), sigma(RangingMethod::Size, ds)) {
+                        (Some(s), Some(ss)) => {
+                            let (w, ws) = (1.0 / (s * s), 1.0 / (ss * ss));
+                            let z = (f64::from(d) * w + f64::from(ds) * ws) / (w + ws);
+                            (Some(z as f32), o, Some((1.0 / (w + ws)).sqrt() as f32))
+                        }
+                        (s, _) => (Some(d), o, s.map(|s| s as f32)),
+                    },
+                    (Some((d, o)), None) => (Some(d), o, sigma(method, d).map(|s| s as f32)),
+                    (None, _) => (None, 0.0, None),
+                };
+                Range { relative_depth: relative.unwrap_or(f32::NAN), distance_m, centre_offset_m, sigma_m }
             })
             .collect();
         let (model, statistic) = match method {
@@ -356,6 +400,11 @@ impl Ranger {
                 let fit = fit?;
                 object_statistic(depth, bbox, self.statistic, |v| fit.metres(depth.kind, v))?
             }
+            RangingMethod::Size => {
+                let cut = bbox.y1 <= 1.0 || bbox.y2 >= depth.height as f32 - 1.0;
+                let prior = self.class_heights.get(class).filter(|_| !cut && bbox.height() >= 2.0)?;
+                (self.camera.as_ref()?.fy * prior.height_m / f64::from(bbox.height())) as f32
+            }
             RangingMethod::GroundPlane => {
                 // A box cut by the frame's bottom edge does not show where the object meets the road.
                 if bbox.y2 >= depth.height as f32 - 2.0 {
@@ -382,7 +431,9 @@ impl Ranger {
         let relative = relative_depth(nearness, depth.width, depth.height, bbox);
         let method = if self.method == RangingMethod::Fused { self.fallback() } else { self.method };
         let (distance_m, centre_offset_m) = self.distance(method, depth, relative, "", bbox, None).map_or((None, 0.0), |(d, o)| (Some(d), o));
-        Range { relative_depth: relative.unwrap_or(f32::NAN), distance_m: distance_m.filter(|d| d.is_finite() && *d > 0.0), centre_offset_m }
+        let distance_m = distance_m.filter(|d| d.is_finite() && *d > 0.0);
+        let sigma_m = distance_m.and_then(|d| error_rel(method, f64::from(d)).map(|s| (s * f64::from(d)) as f32));
+        Range { relative_depth: relative.unwrap_or(f32::NAN), distance_m, centre_offset_m, sigma_m }
     }
 }
 

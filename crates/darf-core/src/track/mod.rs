@@ -876,6 +876,7 @@ impl Tracker {
                 relative_depth: f32::NAN,
                 distance_m: c.info.distance_m,
                 distance_raw_m: None,
+                distance_sigma_m: None,
                 track_id: Some(c.info.track_id),
                 closing_speed_mps: c.info.closing_speed_mps,
                 ttc_s: c.info.ttc_s,
