@@ -199,7 +199,9 @@ fn through_another_lens_the_height_and_horizon_hold_and_a_known_focal_ranges_it(
 
 #[test]
 fn the_box_size_is_a_third_cue_and_fused_weighs_it_by_measured_errors() {
-    let mut pipeline = Pipeline::new(&config()).unwrap();
+    let mut cfg = config();
+    cfg.ranging.fuse_size = true;
+    let mut pipeline = Pipeline::new(&cfg).unwrap();
     let (report, _) = evaluate_kitti(&mut pipeline, &Dataset::open(&data("kitti")).unwrap(), &EvalOptions::default(), |_, _, _| {}).unwrap();
     let median = |name: &str| report.methods[name].overall.abs_rel_median.unwrap();
     let bin = |name: &str, b: &str| report.methods[name].bins[b].abs_rel_median.unwrap();

@@ -130,6 +130,11 @@ pub struct RangingConfig {
     /// ([`selfcal::default_height_priors`]), which a class named again replaces.
     #[serde(deserialize_with = "selfcal::with_default_priors")]
     pub class_heights: std::collections::BTreeMap<String, selfcal::HeightPrior>,
+    /// `fused` also weighs in the `size` distance where the two agree. Off by default: on the
+    /// shared KITTI frames (unoccluded labels) it takes the median error from 5.5 to 4.5 %,
+    /// but on the KITTI tracking drive, where parked cars hide each other's bottoms and vans
+    /// pass for cars, the smoothed distances go from 4.4 to 5.6 %.
+    pub fuse_size: bool,
 }
 
 impl Default for RangingConfig {
@@ -143,6 +148,7 @@ impl Default for RangingConfig {
             to_centre: true,
             road_fit: RoadFitConfig::default(),
             class_heights: selfcal::default_height_priors(),
+            fuse_size: false,
         }
     }
 }
@@ -182,6 +188,7 @@ pub struct Ranger {
     to_centre: bool,
     road_fit: RoadFitConfig,
     class_heights: std::collections::BTreeMap<String, selfcal::HeightPrior>,
+    fuse_size: bool,
 }
 
 /// The ranging of one object.
@@ -201,14 +208,17 @@ pub struct Range {
 
 /// Median relative error `|d − Z| / Z` of a method by true distance (0–10, 10–20, 20–40, 40+ m),
 /// measured by `darf-cli eval kitti ../shared/data/kitti` (RT-MonoDepth-S int8, 27 frames, 122
-/// objects): each method errs in its own way with distance, and `fused` weighs the depth map
-/// against the box's size by them.
+/// objects): each method errs in its own way with distance; they give each distance its sigma,
+/// and `fuse_size` weighs the depth map against the box's size by them.
 const ERROR_CURVES: [(RangingMethod, [f64; 4]); 4] = [
     (RangingMethod::DepthMetric, [0.081, 0.028, 0.096, 0.221]),
     (RangingMethod::Fused, [0.075, 0.028, 0.085, 0.178]),
     (RangingMethod::GroundPlane, [0.140, 0.050, 0.115, 0.236]),
     (RangingMethod::Size, [0.130, 0.039, 0.073, 0.092]),
 ];
+
+/// `fused` weighs in the size only where it agrees with the depth map to this many sigmas.
+const AGREE_SIGMAS: f64 = 2.0;
 
 /// One sigma of `method`'s relative error at `z` metres: the measured median over 0.6745 (a
 /// median absolute error is that many sigmas of a normal error); `None` where not measured.
@@ -265,6 +275,7 @@ impl Ranger {
             to_centre: config.to_centre,
             road_fit: config.road_fit.clone(),
             class_heights: config.class_heights.clone(),
+            fuse_size: config.fuse_size,
         })
     }
 
@@ -340,10 +351,12 @@ impl Ranger {
                 let sigma = |m: RangingMethod, d: f32| error_rel(m, f64::from(d)).map(|s| s * f64::from(d));
                 // `fused` also weighs the box's size where the class has a height prior: the
                 // depth map errs less near, the size far.
-                let size = if method == RangingMethod::Fused { usable(self.distance(RangingMethod::Size, depth, None, class, &bbox, None)) } else { None };
+                let size = if method == RangingMethod::Fused && self.fuse_size { usable(self.distance(RangingMethod::Size, depth, None, class, &bbox, None)) } else { None };
                 let (distance_m, centre_offset_m, sigma_m) = match (own, size) {
                     (Some((d, o)), Some((ds, _))) => match (sigma(method, d), sigma(RangingMethod::Size, ds)) {
-                        (Some(s), Some(ss)) => {
+                        // Readings that disagree beyond their errors are not of one object
+                        // (a van read as a car, a box cut by an occluder): the depth map's stands.
+                        (Some(s), Some(ss)) if (f64::from(d) - f64::from(ds)).abs() <= AGREE_SIGMAS * s.hypot(ss) => {
                             let (w, ws) = (1.0 / (s * s), 1.0 / (ss * ss));
                             let z = (f64::from(d) * w + f64::from(ds) * ws) / (w + ws);
                             (Some(z as f32), o, Some((1.0 / (w + ws)).sqrt() as f32))
