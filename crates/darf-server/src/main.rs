@@ -28,7 +28,7 @@ fn run(args: ServerArgs) -> anyhow::Result<()> {
     // Bind before loading the models so a taken port fails at once.
     let listener = std::net::TcpListener::bind(args.listen).with_context(|| format!("cannot listen on {}", args.listen))?;
     listener.set_nonblocking(true).context("cannot make the listening socket non-blocking")?;
-    let settings = args.settings();
+    let settings = args.settings().map_err(anyhow::Error::msg)?;
     let workers = settings.workers;
     let server = Server::start(config, settings).context("cannot start the inference workers")?;
 

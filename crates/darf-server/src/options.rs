@@ -49,15 +49,20 @@ pub struct ServerArgs {
 }
 
 impl ServerArgs {
-    pub fn settings(&self) -> Settings {
-        Settings {
+    /// The server's settings; an empty `--token` is refused (a `--token "$TOKEN"` whose
+    /// variable is unset would otherwise run the server open).
+    pub fn settings(&self) -> Result<Settings, String> {
+        if self.token.as_deref().is_some_and(|t| t.trim().is_empty()) {
+            return Err("--token (or DARF_TOKEN) is empty: is the variable it comes from unset? Give a token, or leave --token out to run without authentication".into());
+        }
+        Ok(Settings {
             workers: usize::from(self.workers),
-            token: self.token.clone().filter(|t| !t.is_empty()),
+            token: self.token.clone(),
             max_body_bytes: self.max_body_bytes,
             max_pixels: self.max_pixels,
             http_queue: self.http_queue.max(1),
             stream_queue: self.stream_queue as usize,
             io_timeout: Duration::from_secs(self.io_timeout.max(1)),
-        }
+        })
     }
 }

@@ -173,8 +173,20 @@ async fn token_guards_every_v1_route() {
         other => panic!("stream without token must be refused with 401, got {:?}", other.map(|_| "a socket")),
     }
 
-    let r = client.post(server.url("/v1/detect")).bearer_auth("s3cret").header("content-type", "image/png").body(png).send().await.expect("POST");
+    let r = client.post(server.url("/v1/detect")).bearer_auth("s3cret").header("content-type", "image/png").body(png.clone()).send().await.expect("POST");
     assert_eq!(r.status(), 200);
+    // The scheme is case-insensitive (RFC 7235).
+    for scheme in ["bearer", "BEARER"] {
+        let r = client
+            .post(server.url("/v1/detect"))
+            .header("authorization", format!("{scheme} s3cret"))
+            .header("content-type", "image/png")
+            .body(png.clone())
+            .send()
+            .await
+            .expect("POST");
+        assert_eq!(r.status(), 200, "scheme {scheme}");
+    }
     assert_eq!(client.get(server.url("/v1/config")).bearer_auth("s3cret").send().await.expect("GET").status(), 200);
     let ws = common::connect(&server.ws_url("/v1/stream"), Some("s3cret")).await.expect("stream with token");
     drop(ws);
@@ -199,5 +211,23 @@ fn openapi_describes_every_route_and_error_code() {
     ] {
         assert!(server_source.contains(&format!("\"{code}\"")), "{code} is documented but the server never sends it");
         assert!(codes.contains(code), "error code {code} missing from openapi.yaml's Error enum");
+    }
+}
+
+#[test]
+fn an_empty_token_is_refused_at_start() {
+    // `--token "$TOKEN"` with the variable unset must not run the server open.
+    for args in [&["--token", ""][..], &["--token", "  "][..]] {
+        let out = std::process::Command::new(env!("CARGO_BIN_EXE_darf-server"))
+            .arg("--models")
+            .arg(common::shared().join("models"))
+            .args(["--listen", "127.0.0.1:0"])
+            .args(args)
+            .env_remove("DARF_TOKEN")
+            .output()
+            .expect("darf-server runs");
+        assert!(!out.status.success(), "{args:?}");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.contains("--token") && err.contains("empty"), "{err}");
     }
 }
