@@ -299,9 +299,12 @@ fn detect_step(detect: &mut DetectStage, schedule: Option<&mut Schedule>, next: 
             let options = FrameOptions::default();
             let outcome = match schedule {
                 Some(s) => {
-                    // Every frame has its depth here (every-frame schedule).
+                    // Every frame has its depth here (every-frame schedule): the first step only
+                    // checks the frame's time.
                     let t = s.time_of(index, timestamp_ms);
-                    detect.run_scheduled(&image, ScheduledDepth::Own(depth), index, t, &source, &options, &mut s.scheduler)
+                    s.scheduler.wants_depth(t, &image, &source).and_then(|_| {
+                        detect.run_scheduled(&image, ScheduledDepth::Own(depth), index, t, &source, &options, &mut s.scheduler)
+                    })
                 }
                 None => detect.run(&image, depth, index, &source, &options),
             };

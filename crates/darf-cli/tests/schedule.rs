@@ -216,6 +216,9 @@ fn depth_beside_the_frames_comes_in_a_frame_later_and_keeps_every_frame() {
     let inline = serial.iter().filter(|f| ran(f).0).count();
     assert!(arrivals.len().abs_diff(inline) <= 3, "{} maps came in against {inline} inline passes", arrivals.len());
     assert!(serial.iter().all(|f| f["ran"].get("depth_frame").is_none()), "inline maps are the frame's own");
+    // Self-calibration takes the frames the maps come in on: it converges as it does inline.
+    let camera = &frames.last().unwrap()["ranging"]["camera"];
+    assert_eq!(camera["converged"], true, "{camera}");
 
     // The maps range the tracks: confirmed detections have distances from early on.
     let tracked: Vec<&Value> = frames[10..]

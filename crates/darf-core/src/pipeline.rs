@@ -235,9 +235,9 @@ impl DetectStage {
         let t_detect = start.elapsed();
 
         let objects: Vec<(&str, crate::geometry::BBox)> = detections.iter().map(|d| (d.class.as_str(), d.bbox)).collect();
-        // The camera from the objects, on the frames ranged by depth (on video the same objects
-        // come back frame after frame: these are spread out in time).
-        let estimate = match (&mut self.selfcal, &fresh) {
+        // The camera from the objects, on the frames a depth map came in on (on video the same
+        // objects come back frame after frame: these are spread out in time).
+        let estimate = match (&mut self.selfcal, &arrived) {
             (Some(cal), Some(_)) => {
                 let estimate = cal.observe(w, h, detections.iter().map(|d| (d.class.as_str(), d.bbox, d.confidence))).clone();
                 if let Some(camera) = estimate.camera() {
@@ -433,8 +433,7 @@ impl Pipeline {
         options: &FrameOptions,
         schedule: &mut Scheduler,
     ) -> Result<FrameOutput> {
-        schedule.check_time(t, source)?;
-        let depth = if schedule.wants_depth(t, frame) { ScheduledDepth::Own(self.depth.run(frame, source)?) } else { ScheduledDepth::None };
+        let depth = if schedule.wants_depth(t, frame, source)? { ScheduledDepth::Own(self.depth.run(frame, source)?) } else { ScheduledDepth::None };
         self.detect.run_scheduled(frame, depth, index, t, source, options, schedule)
     }
 

@@ -72,15 +72,13 @@ impl StreamPipeline {
     /// A new stream over `pipeline`'s models and settings: depth beside the frames where the
     /// schedule is adaptive and `schedule.depth_async` is on, else inline.
     pub fn new(pipeline: Pipeline) -> Self {
-        let beside = {
-            let s = &pipeline.config().schedule;
-            s.depth_async && s.mode == ScheduleMode::Adaptive && pipeline.config().tracker.enabled
-        };
+        let beside = pipeline.config().schedule.depth_async;
         Self::with_depth_beside(pipeline, beside)
     }
 
     /// As [`new`](Self::new), with depth beside the frames or inline as `beside` says (inline
-    /// keeps everything on the caller's thread, e.g. for a serial run).
+    /// keeps everything on the caller's thread, e.g. for a serial run). Only an adaptive
+    /// schedule (with tracking: without, the scheduler runs every frame) can take it beside.
     pub fn with_depth_beside(pipeline: Pipeline, beside: bool) -> Self {
         let schedule = pipeline.scheduler();
         let (depth, detect) = pipeline.into_stages();
@@ -118,7 +116,6 @@ impl StreamPipeline {
 
     /// Processes the stream's next frame, at `t` seconds.
     pub fn process(&mut self, frame: &RgbImage, index: u64, t: f64, source: &str, options: &FrameOptions) -> Result<FrameOutput> {
-        self.schedule.check_time(t, source)?;
         let earlier = match &mut self.depth {
             Depth::Beside(thread) => thread.arrived(t, &mut self.schedule),
             Depth::Inline(_) => None,
@@ -127,7 +124,7 @@ impl StreamPipeline {
             Some((frame, depth, sightings)) => ScheduledDepth::Earlier { frame, depth, sightings },
             None => ScheduledDepth::None,
         };
-        if self.schedule.wants_depth(t, frame) {
+        if self.schedule.wants_depth(t, frame, source)? {
             match &mut self.depth {
                 Depth::Inline(stage) => depth = ScheduledDepth::Own(stage.run(frame, source)?),
                 Depth::Beside(thread) => {

@@ -320,7 +320,7 @@ impl Scheduler {
     /// Refuses a frame whose time `t` (s) is not finite or does not come after the last
     /// frame's: speeds and times to collision are per second, and a step of zero or less would
     /// invent them. The frame gets an error; the stream goes on from the last good frame.
-    pub fn check_time(&self, t: f64, source: &str) -> Result<()> {
+    fn check_time(&self, t: f64, source: &str) -> Result<()> {
         let detail = match self.last_t {
             _ if !t.is_finite() => format!("timestamp {t} is not a number"),
             Some(last) if t <= last => {
@@ -331,8 +331,11 @@ impl Scheduler {
         Err(Error::Timestamp { source_name: source.to_owned(), detail })
     }
 
-    /// First step of a frame at `t` seconds: whether the depth net runs on it.
-    pub fn wants_depth(&mut self, t: f64, frame: &RgbImage) -> bool {
+    /// First step of every frame, at `t` seconds: whether the depth net runs on it. A frame
+    /// whose time does not come after the last one's is refused here, before it changes
+    /// anything (`source` names it in the error).
+    pub fn wants_depth(&mut self, t: f64, frame: &RgbImage, source: &str) -> Result<bool> {
+        self.check_time(t, source)?;
         let since = |last: Option<f64>| last.map_or(f64::INFINITY, |l| (t - l) * 1e3);
         let depth = match self.config.mode {
             ScheduleMode::EveryFrame => true,
@@ -344,7 +347,7 @@ impl Scheduler {
                     // One pass at a time; after a jump the one on its way is of another scene.
                     late.stale |= self.jump;
                     self.wants_depth |= self.jump;
-                    return false;
+                    return Ok(false);
                 }
                 let early = (self.jump || self.wants_depth) && since(self.last_depth_s) >= self.config.early_depth_gap_ms;
                 since(self.last_depth_s) >= self.config.depth_interval_ms - CADENCE_SLACK_MS || early
@@ -354,7 +357,7 @@ impl Scheduler {
             self.last_depth_s = Some(t);
             self.wants_depth = false;
         }
-        depth
+        Ok(depth)
     }
 
     /// The depth pass [`wants_depth`](Self::wants_depth) asked for at `t` runs beside the
