@@ -204,14 +204,7 @@ fn kitti_tracking(args: CommonArgs) -> Result<std::process::ExitCode> {
         depth_ms_per_frame: run.depth_ms_per_frame,
         depth_ratio: run.depth_ms_per_frame / detector_ms,
         runs: run.counts,
-        camera: stream.camera_estimate().cloned().map(|estimate| darf_core::eval::CameraCheck {
-            true_fx: camera.fx,
-            true_cy: camera.cy,
-            true_height_m: camera.height_m,
-            height_error_rel: (estimate.height_m - camera.height_m).abs() / camera.height_m,
-            horizon_error_deg: ((estimate.horizon_y - camera.cy) / camera.fx).atan().to_degrees().abs(),
-            estimate,
-        }),
+        camera: stream.camera_estimate().cloned().map(|estimate| darf_core::eval::CameraCheck::new(estimate, &camera)),
         accuracy,
     };
     print_report(args.json, &report, || report.table())?;

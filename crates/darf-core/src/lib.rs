@@ -41,6 +41,7 @@ pub mod roi;
 pub mod runtime;
 pub mod schedule;
 pub mod sink;
+mod stats;
 pub mod stream;
 pub mod track;
 #[cfg(feature = "video")]

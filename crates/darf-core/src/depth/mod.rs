@@ -200,15 +200,27 @@ pub(crate) struct DepthIo {
 }
 
 impl DepthIo {
-    /// [`check`](Self::check) at a requested size: the size free dims take, and the size fixed
-    /// dims must have.
+    /// [`check_scaled`](Self::check_scaled) of a network with a full-resolution output at a
+    /// requested size: the size free dims take, and the size fixed dims must have.
     pub fn check_sized(info: &ModelInfo, preset: &str, default: (u32, u32), requested: Option<[u32; 2]>) -> Result<Self> {
-        let Some([w, h]) = requested else { return DepthIo::check(info, preset, default) };
+        DepthIo::check_sized_scaled(info, preset, default, requested, 1)
+    }
+
+    /// [`check_sized`](Self::check_sized) for a network whose output is `1 / output_div` of
+    /// its input's size.
+    pub fn check_sized_scaled(
+        info: &ModelInfo,
+        preset: &str,
+        default: (u32, u32),
+        requested: Option<[u32; 2]>,
+        output_div: u32,
+    ) -> Result<Self> {
+        let Some([w, h]) = requested else { return DepthIo::check_scaled(info, preset, default, output_div) };
         let refuse = |detail: String| Error::Contract { path: info.path.clone(), preset: preset.to_owned(), detail };
         if w == 0 || h == 0 || w % 16 != 0 || h % 16 != 0 {
             return Err(refuse(format!("depth.input_size {w}×{h}: both sides must be positive multiples of 16")));
         }
-        let io = DepthIo::check(info, preset, (w, h))?;
+        let io = DepthIo::check_scaled(info, preset, (w, h), output_div)?;
         if io.input_size != (w, h) {
             return Err(refuse(format!(
                 "its input is fixed at {}×{}, so depth.input_size {w}×{h} needs a model with free input dims",
@@ -218,11 +230,9 @@ impl DepthIo {
         Ok(io)
     }
 
-    pub fn check(info: &ModelInfo, preset: &str, expected: (u32, u32)) -> Result<Self> {
-        DepthIo::check_scaled(info, preset, expected, 1)
-    }
-
-    /// [`check`](Self::check) for a network whose output is `1 / output_div` of its input's size.
+    /// Checks a model's one input `[1, 3, H, W]` and its depth output `[1, H', W']` or
+    /// `[1, 1, H', W']`, `1 / output_div` of the input's size; `expected` is the size free
+    /// input dims take.
     pub fn check_scaled(info: &ModelInfo, preset: &str, expected: (u32, u32), output_div: u32) -> Result<Self> {
         let (ew, eh) = expected;
         let (ow, oh) = (ew / output_div, eh / output_div);

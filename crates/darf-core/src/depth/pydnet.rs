@@ -27,14 +27,7 @@ impl PyDNet {
     pub fn load(path: &Path, runtime: &RuntimeConfig, input_size: Option<[u32; 2]>) -> Result<Self> {
         let session = load_session(path, runtime)?;
         let info = ModelInfo::of(&session, path);
-        let io = DepthIo::check_scaled(&info, "pydnet", (640, 192), 2)?;
-        if let Some([w, h]) = input_size.filter(|&s| s != [io.input_size.0, io.input_size.1]) {
-            return Err(crate::error::Error::Contract {
-                path: path.to_owned(),
-                preset: "pydnet".into(),
-                detail: format!("its input is fixed at {}×{}, so depth.input_size {w}×{h} cannot apply", io.input_size.0, io.input_size.1),
-            });
-        }
+        let io = DepthIo::check_sized_scaled(&info, "pydnet", (640, 192), input_size, 2)?;
         Ok(PyDNet { session, io, buffer: Vec::new() })
     }
 }

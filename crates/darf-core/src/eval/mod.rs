@@ -305,16 +305,23 @@ fn self_calibrate(
         Error::Config("self-calibration needs the pipeline without a configured camera ([camera] mode = \"auto\")".into())
     })?;
     let first = stems.first().ok_or_else(|| Error::Config("no frames to evaluate".into()))?;
-    let [fx, _, _, cy] = kitti::read_calib(&dataset.calib_path(first))?.p2_intrinsics();
-    let truth_h = options.camera_height_m;
-    Ok(CameraCheck {
-        true_fx: fx,
-        true_cy: cy,
-        true_height_m: truth_h,
-        height_error_rel: (estimate.height_m - truth_h).abs() / truth_h,
-        horizon_error_deg: ((estimate.horizon_y - cy) / fx).atan().to_degrees().abs(),
-        estimate,
-    })
+    let [fx, fy, cx, cy] = kitti::read_calib(&dataset.calib_path(first))?.p2_intrinsics();
+    let truth = Camera { fx, fy, cx, cy, height_m: options.camera_height_m, pitch: 0.0, roll: 0.0 };
+    Ok(CameraCheck::new(estimate, &truth))
+}
+
+impl CameraCheck {
+    /// `estimate` against `truth`, a level camera (KITTI's rectified one).
+    pub fn new(estimate: CameraEstimate, truth: &Camera) -> Self {
+        CameraCheck {
+            true_fx: truth.fx,
+            true_cy: truth.cy,
+            true_height_m: truth.height_m,
+            height_error_rel: (estimate.height_m - truth.height_m).abs() / truth.height_m,
+            horizon_error_deg: ((estimate.horizon_y - truth.cy) / truth.fx).atan().to_degrees().abs(),
+            estimate,
+        }
+    }
 }
 
 /// A sequence run through the pipeline under its schedule, with what it cost.

@@ -40,6 +40,7 @@ use serde::{Deserialize, Serialize};
 use crate::geometry::BBox;
 use super::kitti::{kitti_classes_for, TrackLabel};
 use crate::output::FrameResult;
+use crate::stats::median;
 use crate::track::assign::assign_weights as assign;
 
 /// One tracked object of one frame, as the tracker reports it.
@@ -180,15 +181,6 @@ const SCORED_CLASSES: [&str; 6] = ["Car", "Van", "Truck", "Pedestrian", "Person_
 
 /// A scored pair's weight: the count of pairs first, then IoU (in millionths).
 const PAIR_WEIGHT: i64 = 1_000_000_000;
-
-fn median(mut v: Vec<f64>) -> Option<f64> {
-    let n = v.len();
-    if n == 0 {
-        return None;
-    }
-    v.sort_by(f64::total_cmp);
-    Some(if n % 2 == 1 { v[n / 2] } else { 0.5 * (v[n / 2 - 1] + v[n / 2]) })
-}
 
 fn ratio(num: usize, den: usize) -> Option<f64> {
     (den > 0).then(|| num as f64 / den as f64)

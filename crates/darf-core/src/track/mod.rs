@@ -51,6 +51,7 @@ use crate::ranging::camera::Camera;
 use crate::error::{Error, Result};
 use crate::geometry::BBox;
 use crate::output::{FrameResult, RangedDetection};
+use crate::stats::median;
 use kalman::BoxFilter;
 use range::RangeFilter;
 
@@ -407,15 +408,6 @@ fn below_horizon(det: &TrackInput, bottom_y: f32) -> Option<f32> {
     (below.is_finite() && below > MIN_BELOW_HORIZON_SIGMAS * horizon.sigma_px.max(1.0)).then_some(below)
 }
 
-/// The median of `values` (the mean of the middle two for an even count); `None` when empty.
-fn median(mut values: Vec<f64>) -> Option<f64> {
-    if values.is_empty() {
-        return None;
-    }
-    values.sort_by(f64::total_cmp);
-    let mid = values.len() / 2;
-    Some(if values.len() % 2 == 1 { values[mid] } else { 0.5 * (values[mid - 1] + values[mid]) })
-}
 
 impl Track {
     fn new(det: &TrackInput, key: u64, config: &TrackerConfig) -> Option<Self> {
