@@ -5,6 +5,7 @@ mod common;
 
 use common::{config, data, kitti_stems};
 use darf_core::ranging::camera::Camera;
+use darf_core::ranging::focal::FocalSource;
 use darf_core::depth::{DepthKind, DepthMap};
 use darf_core::eval::{evaluate_kitti, EvalOptions};
 use darf_core::eval::kitti::{read_calib, read_labels, Dataset};
@@ -166,33 +167,33 @@ fn self_calibration_finds_the_camera_from_the_frames_alone() {
 }
 
 #[test]
-fn through_another_lens_the_height_and_horizon_hold_and_a_known_focal_ranges_it() {
+fn through_another_lens_the_height_and_horizon_hold_and_the_files_focal_ranges_it() {
     let dir = tempfile::tempdir().unwrap();
-    common::recamera(dir.path(), 2.0 / 3.0);
-    let dataset = Dataset::open(dir.path()).unwrap();
-    let true_fx = read_calib(&dir.path().join("calib/000003.txt")).unwrap().p2_intrinsics()[0];
+    let true_fx = 721.5377 * 1.5;
     let options = EvalOptions { self_calibrate: true, ..EvalOptions::default() };
 
-    // The stated field of view is the wrong one here: height and horizon still come out right.
+    // Files whose EXIF says "0 mm" (unknown): the stated field of view, the wrong one here, is
+    // used and the reason reported; height and horizon still come out right.
+    common::recamera(dir.path(), 2.0 / 3.0, Some(0));
+    let dataset = Dataset::open(dir.path()).unwrap();
+    assert!((read_calib(&dir.path().join("calib/000003.txt")).unwrap().p2_intrinsics()[0] - true_fx).abs() < 1.0);
     let mut pipeline = Pipeline::new(&config()).unwrap();
     let (report, _) = evaluate_kitti(&mut pipeline, &dataset, &options, |_, _, _| {}).unwrap();
     let check = report.camera.as_ref().expect("the camera found");
-    eprintln!("field of view assumed: {}", report.table());
+    eprintln!("EXIF focal 0: {}", report.table());
     assert!(check.estimate.converged && check.height_error_rel < 0.10 && check.horizon_error_deg < 1.0, "{check:?}");
+    assert_eq!(check.estimate.fx_source, FocalSource::FieldOfView);
+    assert!(check.estimate.fx_note.as_deref().is_some_and(|n| n.contains("unknown")), "{check:?}");
 
-    // With the focal length known (as metadata or configuration would give it) the rest is
-    // self-calibrated and the distances are right again.
-    let mut cfg = config();
-    cfg.camera = Some(darf_core::ranging::camera::CameraConfig {
-        mode: darf_core::ranging::camera::CameraMode::Auto,
-        fx: Some(true_fx),
-        ..Default::default()
-    });
-    let mut pipeline = Pipeline::new(&cfg).unwrap();
+    // Files that carry the lens's 35 mm-equivalent focal length, as a camera writes it: the
+    // focal length comes from them and the distances are right again.
+    common::recamera(dir.path(), 2.0 / 3.0, Some(36));
+    let mut pipeline = Pipeline::new(&config()).unwrap();
     let (report, _) = evaluate_kitti(&mut pipeline, &dataset, &options, |_, _, _| {}).unwrap();
-    eprintln!("focal known: {}", report.table());
+    eprintln!("EXIF focal 36 mm: {}", report.table());
     let check = report.camera.as_ref().unwrap();
-    assert!((check.estimate.fx - true_fx).abs() < 1e-6);
+    assert_eq!(check.estimate.fx_source, FocalSource::Exif);
+    assert!((check.estimate.fx - true_fx).abs() / true_fx < 0.01, "{check:?}");
     let median = report.methods["fused"].overall.abs_rel_median.unwrap();
     assert!(median <= 0.10, "fused median {median} through the longer lens");
 }

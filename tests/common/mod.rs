@@ -46,11 +46,33 @@ pub fn kitti_stems() -> Vec<String> {
     stems
 }
 
+/// Writes `image` as a PNG, with `exif` (TIFF bytes) in an `eXIf` chunk.
+pub fn save_png(image: &image::RgbImage, path: &Path, exif: Option<&[u8]>) {
+    let mut info = png::Info::with_size(image.width(), image.height());
+    info.color_type = png::ColorType::Rgb;
+    info.bit_depth = png::BitDepth::Eight;
+    info.exif_metadata = exif.map(|e| e.to_vec().into());
+    let file = std::io::BufWriter::new(std::fs::File::create(path).unwrap());
+    let mut writer = png::Encoder::with_info(file, info).unwrap().write_header().unwrap();
+    writer.write_image_data(image.as_raw()).unwrap();
+}
+
+/// An EXIF block (TIFF bytes) with only `FocalLengthIn35mmFilm`.
+pub fn exif_35mm(focal_mm: u16) -> Vec<u8> {
+    let field = exif::Field { tag: exif::Tag::FocalLengthIn35mmFilm, ifd_num: exif::In::PRIMARY, value: exif::Value::Short(vec![focal_mm]) };
+    let mut writer = exif::experimental::Writer::new();
+    writer.push_field(&field);
+    let mut buf = std::io::Cursor::new(Vec::new());
+    writer.write(&mut buf, false).unwrap();
+    buf.into_inner()
+}
+
 /// A copy of the shared KITTI frames in `dst` as if shot through a lens `1 / frac` times longer
 /// (what `../shared/tools/kitti_recamera.py SRC DST FRAC` does): the centred `frac` of each
 /// frame scaled back to full size, boxes and `P2` following; objects left less than 90 %
-/// visible become `DontCare`.
-pub fn recamera(dst: &Path, frac: f64) {
+/// visible become `DontCare`. With `focal_35mm`, each PNG carries an EXIF block giving that
+/// 35 mm-equivalent focal length, as a camera writes it.
+pub fn recamera(dst: &Path, frac: f64, focal_35mm: Option<u16>) {
     for d in ["image_2", "label_2", "calib"] {
         std::fs::create_dir_all(dst.join(d)).unwrap();
     }
@@ -61,9 +83,8 @@ pub fn recamera(dst: &Path, frac: f64) {
         let (x0, y0) = ((w - cw) / 2.0, (h - ch) / 2.0);
         let s = w / cw;
         let crop = image::imageops::crop_imm(&im, x0.round() as u32, y0.round() as u32, cw.round() as u32, ch.round() as u32).to_image();
-        image::imageops::resize(&crop, im.width(), im.height(), image::imageops::FilterType::CatmullRom)
-            .save(dst.join(format!("image_2/{stem}.png")))
-            .unwrap();
+        let shot = image::imageops::resize(&crop, im.width(), im.height(), image::imageops::FilterType::CatmullRom);
+        save_png(&shot, &dst.join(format!("image_2/{stem}.png")), focal_35mm.map(exif_35mm).as_deref());
         let labels = std::fs::read_to_string(data(&format!("kitti/label_2/{stem}.txt"))).unwrap();
         let mut out = Vec::new();
         for line in labels.lines() {

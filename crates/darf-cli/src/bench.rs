@@ -228,7 +228,7 @@ fn read_frames(input: &str, max: u64) -> Result<(Frames, Option<f64>)> {
     let mut frames = Vec::new();
     for item in items {
         match item? {
-            Item::Frame { source, image, index, timestamp_ms } => {
+            Item::Frame { source, image, index, timestamp_ms, .. } => {
                 // A video's frames share its name; tell them apart by index.
                 let name = if source == input { format!("{source}#{index}") } else { source };
                 frames.push((name, image, timestamp_ms.map_or(index as f64 * frame_s, |ms| ms / 1e3)));

@@ -83,7 +83,10 @@ fn auto(args: &Args, input: &str) -> Result<std::process::ExitCode> {
     let mut pipeline = Pipeline::new(&config).context("loading models")?;
     let bar = crate::progress::frames(info.frames.map_or(0, |n| n.div_ceil(every).min(600)), false);
     for item in items {
-        if let crate::source::Item::Frame { index, image, source, .. } = item? {
+        if let crate::source::Item::Frame { index, image, source, focal, .. } = item? {
+            if let Some(focal) = focal {
+                pipeline.set_focal(focal);
+            }
             if let Err(e) = pipeline.process(&image, index, &source) {
                 bar.suspend(|| eprintln!("warning: {source}: frame {index} skipped: {e}"));
             }
@@ -103,8 +106,11 @@ fn auto(args: &Args, input: &str) -> Result<std::process::ExitCode> {
         estimate.pitch_deg,
         estimate.roll_deg,
         estimate.fx,
-        if config.camera.as_ref().is_some_and(|c| c.fx.is_some()) { "the configuration" } else { "the field of view" },
+        estimate.fx_source.as_str(),
     );
+    if let Some(note) = &estimate.fx_note {
+        eprintln!("warning: {input}: the file's focal length was not used: {note}");
+    }
     let Some(camera) = estimate.camera() else {
         anyhow::bail!("{input}: the camera could not be calibrated: {}", estimate.reason.as_deref().unwrap_or("no estimate"));
     };

@@ -153,8 +153,12 @@ fn kitti_tracking(args: CommonArgs) -> Result<std::process::ExitCode> {
     if !args.self_calibrate {
         pipeline.set_camera(Some(camera))?;
     }
-    // One untimed pass of both networks, so that their first-run set-up is in no timing.
-    if let Some(Ok(Item::Frame { image, .. })) = source::open(&video, Selection { start: 0, every: 1, max: Some(1) }, Duration::from_secs(10), Arc::new(AtomicBool::new(false)))?.1.next() {
+    // One untimed pass of both networks, so that their first-run set-up is in no timing; the
+    // video's focal length (a container tag) holds for all its frames.
+    if let Some(Ok(Item::Frame { image, focal, .. })) = source::open(&video, Selection { start: 0, every: 1, max: Some(1) }, Duration::from_secs(10), Arc::new(AtomicBool::new(false)))?.1.next() {
+        if let Some(focal) = focal {
+            pipeline.set_focal(focal);
+        }
         pipeline.process(&image, 0, &video)?;
         darf_core::roi::detect_full(pipeline.detector(), &image, config.detector.imgsz, &config.detector.thresholds())?;
     }

@@ -24,6 +24,7 @@ use indicatif::ProgressStyle;
 use tracing_indicatif::span_ext::IndicatifSpanExt;
 
 use darf_core::args::ModelArgs;
+use darf_core::ranging::focal::FocalReading;
 use crate::source::{self, Item, Selection, SourceInfo};
 
 /// Frames waiting between two stages: enough to absorb jitter, few enough to bound memory.
@@ -273,6 +274,15 @@ enum Runner {
     Stream(StreamPipeline, f64),
 }
 
+impl Runner {
+    fn set_focal(&mut self, focal: FocalReading) {
+        match self {
+            Runner::Frames(pipeline, _) => pipeline.set_focal(focal),
+            Runner::Stream(stream, _) => stream.set_focal(focal),
+        }
+    }
+}
+
 /// Where frames are read from, reopened on the reader's own thread.
 struct Reader<'a> {
     input: &'a str,
@@ -284,8 +294,8 @@ struct Reader<'a> {
 /// Stage one for an item: its depth, or the failure it already is.
 fn depth_step(depth: &mut DepthStage, item: Item, decode_ms: f64) -> Stage2 {
     match item {
-        Item::Frame { index, timestamp_ms, source, image } => match depth.run(&image, &source) {
-            Ok(d) => Stage2::Ready { index, timestamp_ms, source, image, depth: d, decode_ms },
+        Item::Frame { index, timestamp_ms, source, image, focal } => match depth.run(&image, &source) {
+            Ok(d) => Stage2::Ready { index, timestamp_ms, source, image, focal, depth: d, decode_ms },
             Err(e) => Stage2::Done(Done { index, timestamp_ms, source, decode_ms, outcome: Err(e.to_string()) }),
         },
         Item::Failed(f) => Stage2::Done(Done::failed(f, decode_ms)),
@@ -295,7 +305,10 @@ fn depth_step(depth: &mut DepthStage, item: Item, decode_ms: f64) -> Stage2 {
 /// Stage two: DARF, detection and ranging of a frame with its depth (tracked, on video).
 fn detect_step(detect: &mut DetectStage, schedule: Option<&mut Schedule>, next: Stage2) -> Done {
     match next {
-        Stage2::Ready { index, timestamp_ms, source, image, depth, decode_ms } => {
+        Stage2::Ready { index, timestamp_ms, source, image, focal, depth, decode_ms } => {
+            if let Some(focal) = focal {
+                detect.set_focal(focal);
+            }
             let options = FrameOptions::default();
             let outcome = match schedule {
                 Some(s) => {
@@ -317,7 +330,10 @@ fn detect_step(detect: &mut DetectStage, schedule: Option<&mut Schedule>, next: 
 /// One item through both networks under the video's schedule, or as a still image.
 fn infer_step(runner: &mut Runner, item: Item, decode_ms: f64) -> Done {
     match item {
-        Item::Frame { index, timestamp_ms, source, image } => {
+        Item::Frame { index, timestamp_ms, source, image, focal } => {
+            if let Some(focal) = focal {
+                runner.set_focal(focal);
+            }
             let options = FrameOptions::default();
             let outcome = match runner {
                 Runner::Frames(pipeline, Some(s)) => {
@@ -364,7 +380,15 @@ fn run_serial(items: source::Items, mut runner: Runner, write: &mut dyn FnMut(Do
 
 /// What flows from the depth stage to the detect stage.
 enum Stage2 {
-    Ready { index: u64, timestamp_ms: Option<f64>, source: String, image: RgbImage, depth: FrameDepth, decode_ms: f64 },
+    Ready {
+        index: u64,
+        timestamp_ms: Option<f64>,
+        source: String,
+        image: RgbImage,
+        focal: Option<FocalReading>,
+        depth: FrameDepth,
+        decode_ms: f64,
+    },
     Done(Done),
 }
 

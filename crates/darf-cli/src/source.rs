@@ -8,12 +8,14 @@ use std::time::Duration;
 
 use anyhow::{bail, Result};
 use darf_core::input;
+use darf_core::ranging::focal::FocalReading;
 use darf_core::sink::FailedFrame;
 use image::RgbImage;
 
 /// One frame to process, or one that could not be read.
 pub enum Item {
-    Frame { index: u64, timestamp_ms: Option<f64>, source: String, image: RgbImage },
+    /// `focal`: what the file's metadata says of the camera's focal length.
+    Frame { index: u64, timestamp_ms: Option<f64>, source: String, image: RgbImage, focal: Option<FocalReading> },
     Failed(FailedFrame),
 }
 
@@ -86,8 +88,8 @@ fn open_images(path: &Path) -> Result<(SourceInfo, Items)> {
     let info = SourceInfo { frames: Some(files.len() as u64), fps: None, is_video: false };
     let items = files.into_iter().enumerate().map(|(i, file)| {
         let source = file.display().to_string();
-        Ok(match input::read_image(&file) {
-            Ok(image) => Item::Frame { index: i as u64, timestamp_ms: None, source, image },
+        Ok(match input::read_image_with_focal(&file) {
+            Ok((image, focal)) => Item::Frame { index: i as u64, timestamp_ms: None, source, image, focal },
             Err(e) => Item::Failed(FailedFrame { index: i as u64, timestamp_ms: None, source, error: e.to_string() }),
         })
     });
@@ -101,11 +103,16 @@ fn open_video(input: &str, timeout: Duration, stop: Arc<AtomicBool>) -> Result<(
     let meta = reader.info().clone();
     let info = SourceInfo { frames: meta.frames, fps: (meta.fps > 0.0).then_some(meta.fps), is_video: true };
     let source = input.to_owned();
+    let focal = meta.focal;
     let items = reader.map(move |item| {
         Ok(match item? {
-            VideoItem::Frame(f) => {
-                Item::Frame { index: f.index, timestamp_ms: Some(f.timestamp_ms), source: source.clone(), image: f.image }
-            }
+            VideoItem::Frame(f) => Item::Frame {
+                index: f.index,
+                timestamp_ms: Some(f.timestamp_ms),
+                source: source.clone(),
+                image: f.image,
+                focal: focal.clone(),
+            },
             VideoItem::Failed { index, timestamp_ms, error } => {
                 Item::Failed(FailedFrame { index, timestamp_ms, source: source.clone(), error })
             }

@@ -62,3 +62,36 @@ fn calibrate_auto_writes_a_camera_for_later_runs() {
     assert!(!out.status.success());
     assert!(stderr(&out).contains("could not be calibrated"), "{}", stderr(&out));
 }
+
+#[test]
+fn a_phone_videos_focal_length_tag_gives_fx_and_a_broken_one_is_reported() {
+    let dir = tempfile::tempdir().unwrap();
+    let video = shared().join("data/kitti_tracking/0000/video.mp4");
+    // The KITTI clip remuxed with the tag Apple's phones write (24 mm-equivalent is KITTI's
+    // camera: 721 px over 1242 × 375); "0" is a broken one.
+    let run = |focal: &str| {
+        let tagged = dir.path().join(format!("tagged_{focal}.mov"));
+        let status = std::process::Command::new("ffmpeg")
+            .args(["-loglevel", "error", "-y", "-i", video.to_str().unwrap(), "-frames:v", "3", "-c", "copy"])
+            .args(["-movflags", "use_metadata_tags", "-metadata"])
+            .arg(format!("com.apple.quicktime.camera.focal_length.35mm_equivalent={focal}"))
+            .arg(&tagged)
+            .status()
+            .expect("the ffmpeg command-line tool (Debian package ffmpeg) is installed");
+        assert!(status.success());
+        let out_path = dir.path().join(format!("{focal}.jsonl"));
+        let out = darf(&[tagged.to_str().unwrap(), "--jsonl", out_path.to_str().unwrap(), "-q"]);
+        assert!(out.status.success(), "{}", stderr(&out));
+        let frames = jsonl(&out_path);
+        assert_eq!(frames.len(), 3);
+        frames[2]["ranging"]["camera"].clone()
+    };
+    let camera = run("24");
+    assert_eq!(camera["fx_source"], "container", "{camera}");
+    let fx = camera["fx"].as_f64().unwrap();
+    assert!((fx - 721.5).abs() < 5.0, "fx {fx}");
+    let camera = run("0");
+    assert_eq!(camera["fx_source"], "field-of-view", "{camera}");
+    assert!(camera["fx_note"].as_str().is_some_and(|n| n.contains("unknown")), "{camera}");
+    assert!(camera["fx"].as_f64().unwrap().is_finite());
+}

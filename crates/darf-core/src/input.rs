@@ -2,9 +2,10 @@
 
 use std::path::{Path, PathBuf};
 
-use image::{ImageReader, RgbImage};
+use image::{DynamicImage, ImageDecoder, ImageReader, RgbImage};
 
 use crate::error::{Error, Result};
+use crate::ranging::focal::{focal_from_exif, FocalReading};
 
 /// File extensions treated as images when listing a folder.
 pub const IMAGE_EXTENSIONS: [&str; 4] = ["png", "jpg", "jpeg", "bmp"];
@@ -32,15 +33,26 @@ pub fn has_image_extension(path: &Path) -> bool {
 
 /// Decodes an image file to RGB, refusing unreadable, non-image and empty files.
 pub fn read_image(path: &Path) -> Result<RgbImage> {
+    read_image_with_focal(path).map(|(image, _)| image)
+}
+
+/// [`read_image`], with what the file's EXIF block says of the focal length (`None` where it
+/// says nothing; see [`crate::ranging::focal`]).
+pub fn read_image_with_focal(path: &Path) -> Result<(RgbImage, Option<FocalReading>)> {
     let bytes = std::fs::read(path).map_err(|e| Error::Image {
         source_name: path.display().to_string(),
         detail: format!("cannot read: {e}"),
     })?;
-    decode_image(&bytes, &path.display().to_string())
+    decode_image_with_focal(&bytes, &path.display().to_string())
 }
 
 /// Decodes an encoded image held in memory (JPEG, PNG, BMP).
 pub fn decode_image(bytes: &[u8], source_name: &str) -> Result<RgbImage> {
+    decode_image_with_focal(bytes, source_name).map(|(image, _)| image)
+}
+
+/// [`decode_image`], with the focal length from the image's EXIF block.
+pub fn decode_image_with_focal(bytes: &[u8], source_name: &str) -> Result<(RgbImage, Option<FocalReading>)> {
     let err = |detail: String| Error::Image { source_name: source_name.to_owned(), detail };
     if !jpeg_is_complete(bytes) {
         return Err(err(format!("truncated JPEG ({} bytes, no end-of-image marker)", bytes.len())));
@@ -51,11 +63,15 @@ pub fn decode_image(bytes: &[u8], source_name: &str) -> Result<RgbImage> {
     if reader.format().is_none() {
         return Err(err("not an image (unrecognised format)".into()));
     }
-    let image = reader.decode().map_err(|e| err(format!("cannot decode: {e}")))?;
+    let mut decoder = reader.into_decoder().map_err(|e| err(format!("cannot decode: {e}")))?;
+    // Metadata is a hint: an unreadable block only loses the hint.
+    let exif = decoder.exif_metadata().ok().flatten();
+    let image = DynamicImage::from_decoder(decoder).map_err(|e| err(format!("cannot decode: {e}")))?;
     if image.width() == 0 || image.height() == 0 {
         return Err(err(format!("image is {}×{}", image.width(), image.height())));
     }
-    Ok(image.to_rgb8())
+    let focal = exif.and_then(|raw| focal_from_exif(&raw, image.width(), image.height()).transpose());
+    Ok((image.to_rgb8(), focal))
 }
 
 /// Whether `bytes`, if a JPEG, ends with its end-of-image marker (FF D9, maybe followed by

@@ -9,6 +9,7 @@ use std::time::{Duration, Instant};
 use image::RgbImage;
 
 use crate::ranging::camera::{Camera, CameraMode};
+use crate::ranging::focal::FocalReading;
 use crate::ranging::selfcal::{CameraEstimate, SelfCalConfig, SelfCalibration};
 
 /// Objects self-calibration needs before its camera is used.
@@ -114,6 +115,14 @@ impl DetectStage {
     /// The ranging in use.
     pub fn ranger(&self) -> &Ranger {
         &self.ranger
+    }
+
+    /// Passes what the input's metadata says of the focal length to self-calibration (see
+    /// [`crate::ranging::focal`]); without self-calibration there is nothing to do.
+    pub fn set_focal(&mut self, reading: FocalReading) {
+        if let Some(selfcal) = &mut self.selfcal {
+            selfcal.set_focal(reading);
+        }
     }
 
     /// The camera self-calibration has so far; `None` where a camera is given (or before the
@@ -389,6 +398,11 @@ impl Pipeline {
     /// Sets the camera ranging uses from the next frame on.
     pub fn set_camera(&mut self, camera: Option<Camera>) -> Result<()> {
         self.detect.set_camera(camera)
+    }
+
+    /// See [`DetectStage::set_focal`].
+    pub fn set_focal(&mut self, reading: FocalReading) {
+        self.detect.set_focal(reading)
     }
 
     pub fn ranger(&self) -> &Ranger {

@@ -109,6 +109,11 @@ impl StreamPipeline {
         self.detect.camera_estimate()
     }
 
+    /// See [`crate::Pipeline::set_focal`].
+    pub fn set_focal(&mut self, reading: crate::ranging::focal::FocalReading) {
+        self.detect.set_focal(reading)
+    }
+
     /// Sets the camera ranging uses from the next frame on.
     pub fn set_camera(&mut self, camera: Option<crate::ranging::camera::Camera>) -> Result<()> {
         self.detect.set_camera(camera)

@@ -16,7 +16,7 @@ pub mod mot;
 
 use crate::error::{Error, Result};
 use crate::geometry::BBox;
-use crate::input::read_image;
+use crate::input::{read_image, read_image_with_focal};
 use crate::output::FrameResult;
 use crate::pipeline::{FrameOptions, Pipeline};
 use crate::ranging::camera::Camera;
@@ -298,7 +298,10 @@ fn self_calibrate(
 ) -> Result<CameraCheck> {
     for (i, stem) in stems.iter().enumerate() {
         progress(i, stems.len(), stem);
-        let frame = read_image(&dataset.image_path(stem))?;
+        let (frame, focal) = read_image_with_focal(&dataset.image_path(stem))?;
+        if let Some(focal) = focal {
+            pipeline.set_focal(focal);
+        }
         pipeline.process(&frame, i as u64, stem)?;
     }
     let estimate = pipeline.camera_estimate().cloned().ok_or_else(|| {

@@ -7,6 +7,7 @@ use serde::{Deserialize, Serialize};
 
 pub mod calibrate;
 pub mod camera;
+pub mod focal;
 mod model;
 pub mod roadscale;
 pub mod selfcal;

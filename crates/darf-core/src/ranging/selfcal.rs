@@ -14,7 +14,8 @@
 //! class's spread of heights, and the odd one (a van among cars, an occluded bottom, a person
 //! on a balcony) is weighted out. The focal length is the one thing the pixels cannot give: all
 //! monocular cues (object sizes, the road's slope, a metric depth net's metres) scale with it,
-//! so it comes from the configuration or a stated field of view.
+//! so it comes from the configuration, the file's metadata ([`super::focal`]) or a stated field
+//! of view, in that order.
 
 use std::collections::{BTreeMap, VecDeque};
 
@@ -22,6 +23,7 @@ use nalgebra::{Matrix3, Vector3};
 use serde::{Deserialize, Serialize};
 
 use super::camera::Camera;
+use super::focal::{focal_from_fov, FocalReading, FocalSource};
 use crate::geometry::BBox;
 
 /// Objects kept for the fit, the latest.
@@ -81,6 +83,11 @@ pub struct CameraEstimate {
     pub fy: f64,
     pub cx: f64,
     pub cy: f64,
+    /// Where fx comes from: `configured`, `exif`, `container` or `field-of-view`.
+    pub fx_source: FocalSource,
+    /// Why the file's focal length was not used, where it had a broken one.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub fx_note: Option<String>,
     pub height_m: f64,
     pub pitch_deg: f64,
     pub roll_deg: f64,
@@ -129,12 +136,19 @@ pub struct SelfCalibration {
     config: SelfCalConfig,
     size: Option<(u32, u32)>,
     samples: VecDeque<Sample>,
+    focal: Option<FocalReading>,
     estimate: Option<CameraEstimate>,
 }
 
 impl SelfCalibration {
     pub fn new(config: SelfCalConfig) -> Self {
-        SelfCalibration { config, size: None, samples: VecDeque::new(), estimate: None }
+        SelfCalibration { config, size: None, samples: VecDeque::new(), focal: None, estimate: None }
+    }
+
+    /// What the file's metadata says of the focal length, for frames of the size it was read
+    /// at: used unless fx is configured; a broken one is reported and the field of view used.
+    pub fn set_focal(&mut self, reading: FocalReading) {
+        self.focal = Some(reading);
     }
 
     /// Takes one frame's detections, `(class, box, confidence)`, and refits. A frame of another
@@ -172,7 +186,12 @@ impl SelfCalibration {
 
     fn fit(&self, width: u32, height: u32) -> CameraEstimate {
         let (w, h) = (f64::from(width), f64::from(height));
-        let fx = self.config.fx.unwrap_or_else(|| w / 2.0 / (self.config.hfov_deg.to_radians() / 2.0).tan());
+        let (fx, fx_source, fx_note) = match (self.config.fx, &self.focal) {
+            (Some(fx), _) => (fx, FocalSource::Configured, None),
+            (None, Some(Ok(hint))) => (hint.fx_px, hint.source, None),
+            (None, Some(Err(why))) => (focal_from_fov(self.config.hfov_deg, width), FocalSource::FieldOfView, Some(why.clone())),
+            (None, None) => (focal_from_fov(self.config.hfov_deg, width), FocalSource::FieldOfView, None),
+        };
         let mut est = CameraEstimate {
             source: "self-calibration".into(),
             converged: false,
@@ -180,6 +199,8 @@ impl SelfCalibration {
             fy: fx,
             cx: w / 2.0,
             cy: h / 2.0,
+            fx_source,
+            fx_note,
             height_m: 1.5,
             pitch_deg: 0.0,
             roll_deg: 0.0,

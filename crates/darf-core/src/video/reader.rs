@@ -11,6 +11,7 @@ use ff::util::frame::video::Video as AvFrame;
 use image::{imageops, RgbImage};
 
 use crate::error::{Error, Result};
+use crate::ranging::focal::{focal_from_tags, FocalReading};
 
 /// How a video is opened and read.
 #[derive(Debug, Clone)]
@@ -41,6 +42,9 @@ pub struct VideoInfo {
     pub codec: String,
     /// Clockwise rotation applied to every frame, degrees.
     pub rotation: u32,
+    /// What the container's tags say of the focal length, for frames of this size (phones
+    /// write one; see [`crate::ranging::focal`]).
+    pub focal: Option<FocalReading>,
 }
 
 /// One decoded frame.
@@ -144,7 +148,14 @@ impl VideoReader {
             return Err(err(format!("video stream has no frame size (codec {codec})")));
         }
         let (width, height) = if rotation % 180 == 90 { (h, w) } else { (w, h) };
-        let info = VideoInfo { width, height, fps, frames, codec, rotation };
+        let tags: Vec<(String, String)> = input
+            .metadata()
+            .iter()
+            .chain(stream.metadata().iter())
+            .map(|(k, v)| (k.to_owned(), v.to_owned()))
+            .collect();
+        let focal = focal_from_tags(tags.iter().map(|(k, v)| (k.as_str(), v.as_str())), width, height).transpose();
+        let info = VideoInfo { width, height, fps, frames, codec, rotation, focal };
         Ok(VideoReader {
             input,
             stream_index,
