@@ -94,10 +94,13 @@ pub struct TrackerConfig {
     pub max_misses: u32,
     /// ...and up to this many seconds, whichever ends it first.
     pub max_age_s: f64,
-    /// Sigma of a measured distance's scatter from frame to frame, as a fraction of the distance
-    /// (monocular ranging errs in proportion to it). The error an object keeps from frame to
-    /// frame is no noise a filter can remove, and the odd far-off reading is the gate's
-    /// (`range_gate_sigma`), so this is smaller than ranging's typical error.
+    /// Sigma of a measured distance's scatter, as a fraction of the distance (monocular ranging
+    /// errs in proportion to it). Ranging's error wanders rather than jumps, so this is its
+    /// change over about a second, the span a closing speed is read over: on KITTI 0000's
+    /// every-frame distances against the labels, 2.7 % from one frame to the next, 4.4 % over
+    /// 0.5 s and 5.4 % over 1 s on either half of the sequence. Scaling it by the method's error
+    /// curve (`distance_sigma_m`) instead, at 0.6 or 1.2 of it, made smoothed distances and
+    /// speeds worse on both halves.
     pub range_sigma_rel: f32,
     /// White-acceleration noise density of the range filter, m/s² per √Hz: how fast the closing
     /// speed is allowed to change.
