@@ -221,6 +221,7 @@ paths:
                       workers: { type: integer }
                       max_body_bytes: { type: integer }
                       max_pixels: { type: integer }
+                      max_decode_bytes: { type: integer }
                       http_queue: { type: integer }
                       stream_queue: { type: integer }
                       io_timeout: { type: number }

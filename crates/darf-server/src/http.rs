@@ -96,9 +96,20 @@ async fn detect(
         return Err(ApiError::bad_request("mode applies to /v1/stream only"));
     }
     let options = query.frame_options()?;
-    check_content_type(&headers)?;
+    let declared = check_content_type(&headers)?;
     if bytes.is_empty() {
         return Err(ApiError::bad_request("the request body is empty; send a JPEG or PNG image"));
+    }
+    // The bytes must be what the header says: a decoder picked by sniffing would take any
+    // format it knows, whatever the client declared.
+    if let Ok(found) = image::guess_format(&bytes) {
+        if found != declared {
+            return Err(ApiError::new(
+                StatusCode::UNSUPPORTED_MEDIA_TYPE,
+                "unsupported_media_type",
+                format!("Content-Type says {} but the body is {}", declared.to_mime_type(), found.to_mime_type()),
+            ));
+        }
     }
     let index = app.http_frames.fetch_add(1, Ordering::Relaxed);
     let (reply, result) = oneshot::channel();
@@ -139,9 +150,16 @@ async fn detect(
 }
 
 /// The body, up to `limit` bytes. Past the limit it is read on and discarded (up to four times
-/// the limit) before the 413, so the client gets to read the answer.
+/// the limit) before the 413, so the client gets to read the answer; a declared length past
+/// that, or past the limit with `Expect: 100-continue`, gets the 413 at once.
 async fn read_body(body: Body, headers: &HeaderMap, limit: usize, timeout: Duration) -> Result<Bytes, ApiError> {
     let declared = headers.get(header::CONTENT_LENGTH).and_then(|v| v.to_str().ok()).and_then(|v| v.parse::<u64>().ok());
+    // Refused before a byte is read (so before `100 Continue`) where the client waits to be
+    // told, or declares more than would be read and discarded anyway.
+    let waits = headers.get(header::EXPECT).is_some_and(|v| v.as_bytes().eq_ignore_ascii_case(b"100-continue"));
+    if declared.is_some_and(|n| n > limit as u64 && (waits || n > (limit as u64).saturating_mul(4))) {
+        return Err(too_large(limit));
+    }
     let mut keep = declared.is_none_or(|n| n <= limit as u64);
     let mut data = BytesMut::with_capacity(if keep { declared.unwrap_or(0) as usize } else { 0 });
     let mut total = 0usize;
@@ -177,8 +195,8 @@ fn too_large(limit: usize) -> ApiError {
     ApiError::new(StatusCode::PAYLOAD_TOO_LARGE, "payload_too_large", format!("the body is larger than {limit} bytes"))
 }
 
-/// Only JPEG and PNG bodies are accepted, and they must say so.
-fn check_content_type(headers: &HeaderMap) -> Result<(), ApiError> {
+/// Only JPEG and PNG bodies are accepted, and they must say so: the format declared.
+fn check_content_type(headers: &HeaderMap) -> Result<image::ImageFormat, ApiError> {
     let Some(value) = headers.get(header::CONTENT_TYPE) else {
         return Err(ApiError::new(
             StatusCode::UNSUPPORTED_MEDIA_TYPE,
@@ -188,7 +206,8 @@ fn check_content_type(headers: &HeaderMap) -> Result<(), ApiError> {
     };
     let essence = value.to_str().unwrap_or("").split(';').next().unwrap_or("").trim().to_ascii_lowercase();
     match essence.as_str() {
-        "image/jpeg" | "image/jpg" | "image/png" => Ok(()),
+        "image/jpeg" | "image/jpg" => Ok(image::ImageFormat::Jpeg),
+        "image/png" => Ok(image::ImageFormat::Png),
         _ => Err(ApiError::new(
             StatusCode::UNSUPPORTED_MEDIA_TYPE,
             "unsupported_media_type",

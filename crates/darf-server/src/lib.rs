@@ -39,6 +39,7 @@ pub struct Settings {
     pub token: Option<String>,
     pub max_body_bytes: usize,
     pub max_pixels: u64,
+    pub max_decode_bytes: u64,
     pub http_queue: usize,
     pub stream_queue: usize,
     #[serde(serialize_with = "seconds")]
@@ -56,6 +57,7 @@ impl Default for Settings {
             token: None,
             max_body_bytes: 16 * 1024 * 1024,
             max_pixels: 8192 * 8192,
+            max_decode_bytes: 256 * 1024 * 1024,
             http_queue: 32,
             stream_queue: 4,
             io_timeout: Duration::from_secs(30),
@@ -99,7 +101,7 @@ impl Server {
         }
         let metrics = Metrics::new()?;
         let scheduler = Arc::new(Scheduler::default());
-        let limits = FrameLimits { max_pixels: settings.max_pixels };
+        let limits = FrameLimits { max_pixels: settings.max_pixels, max_decode_bytes: settings.max_decode_bytes };
         let workers = Workers::start(settings.workers.max(1), &config, Arc::clone(&scheduler), metrics.clone(), limits)?;
         let app = Arc::new(App {
             config,

@@ -35,6 +35,11 @@ pub struct ServerArgs {
     #[arg(long, value_name = "PIXELS", default_value_t = 8192 * 8192)]
     pub max_pixels: u64,
 
+    /// Memory decoding one frame may take, in bytes: the decoded picture at its own bytes per
+    /// pixel, the decoder's working copy and the RGB copy, judged from the header first.
+    #[arg(long, value_name = "BYTES", default_value_t = 256 * 1024 * 1024)]
+    pub max_decode_bytes: u64,
+
     /// HTTP frames that may wait for a worker before requests get 503.
     #[arg(long, value_name = "N", default_value_t = 32)]
     pub http_queue: usize,
@@ -60,6 +65,7 @@ impl ServerArgs {
             token: self.token.clone(),
             max_body_bytes: self.max_body_bytes,
             max_pixels: self.max_pixels,
+            max_decode_bytes: self.max_decode_bytes,
             http_queue: self.http_queue.max(1),
             stream_queue: self.stream_queue as usize,
             io_timeout: Duration::from_secs(self.io_timeout.max(1)),

@@ -13,7 +13,7 @@ use std::time::Instant;
 
 use axum::body::Bytes;
 use darf_core::{Config, FrameOptions, FrameResult, Pipeline};
-use image::ImageReader;
+use image::{DynamicImage, ImageDecoder, ImageFormat, ImageReader, RgbImage};
 use tokio::sync::oneshot;
 
 use crate::error::{FrameError, ServerError};
@@ -159,6 +159,57 @@ impl Drop for SourceHandle {
 #[derive(Debug, Clone, Copy)]
 pub struct FrameLimits {
     pub max_pixels: u64,
+    /// Memory decoding one frame may take, bytes (see [`decode_frame`]).
+    pub max_decode_bytes: u64,
+}
+
+/// Decodes a JPEG or PNG frame within `limits`, judged from its header before any pixel is
+/// decoded: a small file can claim a huge or deep picture (an 8000×8000 PNG compresses to
+/// 186 kB). The cost counted is the decoded buffer at the file's own bytes per pixel, once more
+/// for the decoder's working copy, and the RGB copy the pipeline takes; the decoder's own
+/// allocations are capped at the same budget.
+fn decode_frame(bytes: &[u8], source_name: &str, limits: FrameLimits) -> Result<RgbImage, FrameError> {
+    let bad = |detail: String| FrameError::BadImage(format!("{source_name}: {detail}"));
+    let format = image::guess_format(bytes).map_err(|_| bad("not an image (unrecognised bytes; send JPEG or PNG)".into()))?;
+    if !matches!(format, ImageFormat::Jpeg | ImageFormat::Png) {
+        return Err(bad(format!("only JPEG and PNG frames are accepted, not {format:?}")));
+    }
+    if format == ImageFormat::Jpeg && !darf_core::input::jpeg_is_complete(bytes) {
+        return Err(bad(format!("truncated JPEG ({} bytes, no end-of-image marker)", bytes.len())));
+    }
+    let mut reader = ImageReader::with_format(Cursor::new(bytes), format);
+    let mut decode_limits = image::Limits::default();
+    decode_limits.max_alloc = Some(limits.max_decode_bytes);
+    reader.limits(decode_limits);
+    let too_large = |what: String| {
+        FrameError::TooLarge(format!("{what}, more than the {} bytes this server decodes a frame in (--max-decode-bytes)", limits.max_decode_bytes))
+    };
+    let decoder = reader.into_decoder().map_err(|e| match e {
+        image::ImageError::Limits(_) => too_large("its header alone".into()),
+        e => bad(format!("cannot decode: {e}")),
+    })?;
+    let (w, h) = decoder.dimensions();
+    let pixels = u64::from(w) * u64::from(h);
+    if pixels > limits.max_pixels {
+        return Err(FrameError::TooLarge(format!(
+            "image is {w}×{h} = {pixels} pixels, more than the {} this server accepts (--max-pixels)",
+            limits.max_pixels
+        )));
+    }
+    let color = decoder.color_type();
+    let rgb_copy = if color == image::ColorType::Rgb8 { 0 } else { pixels * 3 };
+    let cost = decoder.total_bytes().saturating_mul(2).saturating_add(rgb_copy);
+    if cost > limits.max_decode_bytes {
+        return Err(too_large(format!("a {w}×{h} {color:?} image takes {cost} bytes to decode")));
+    }
+    let image = DynamicImage::from_decoder(decoder).map_err(|e| match e {
+        image::ImageError::Limits(_) => too_large(format!("decoding the {w}×{h} {color:?} image took")),
+        e => bad(format!("cannot decode: {e}")),
+    })?;
+    if image.width() == 0 || image.height() == 0 {
+        return Err(bad(format!("image is {}×{}", image.width(), image.height())));
+    }
+    Ok(image.into_rgb8())
 }
 
 /// The worker threads, started with their models loaded.
@@ -253,20 +304,8 @@ fn process(
     limits: FrameLimits,
     metrics: &Metrics,
 ) -> Result<FrameResult, FrameError> {
-    // Check the header's size before decoding, so a small file cannot claim gigabytes.
-    if let Ok((w, h)) = ImageReader::new(Cursor::new(bytes)).with_guessed_format().and_then(|r| {
-        r.into_dimensions().map_err(|e| std::io::Error::other(e.to_string()))
-    }) {
-        let pixels = u64::from(w) * u64::from(h);
-        if pixels > limits.max_pixels {
-            return Err(FrameError::TooLarge(format!(
-                "image is {w}×{h} = {pixels} pixels, more than the {} this server accepts",
-                limits.max_pixels
-            )));
-        }
-    }
     let start = Instant::now();
-    let frame = darf_core::input::decode_image(bytes, source_name).map_err(|e| FrameError::BadImage(e.to_string()))?;
+    let frame = decode_frame(bytes, source_name, limits)?;
     metrics.observe_stage("decode", start.elapsed().as_secs_f64());
     let output = match schedule {
         Some((schedule, t)) => {

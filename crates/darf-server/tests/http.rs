@@ -231,3 +231,84 @@ fn an_empty_token_is_refused_at_start() {
         assert!(err.contains("--token") && err.contains("empty"), "{err}");
     }
 }
+
+/// Peak resident memory of a process, kB.
+fn peak_rss_kb(pid: u32) -> u64 {
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).expect("/proc status");
+    let line = status.lines().find(|l| l.starts_with("VmHWM:")).expect("VmHWM");
+    line.split_whitespace().nth(1).and_then(|v| v.parse().ok()).expect("a number")
+}
+
+/// The head of the first response on a raw connection after sending `request`.
+async fn raw_response_head(server: &Server, request: &[u8]) -> String {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let addr = server.url("").trim_start_matches("http://").trim_end_matches('/').to_owned();
+    let mut socket = tokio::net::TcpStream::connect(addr).await.expect("connect");
+    socket.write_all(request).await.expect("send");
+    let mut buf = vec![0u8; 4096];
+    let n = tokio::time::timeout(std::time::Duration::from_secs(5), socket.read(&mut buf))
+        .await
+        .expect("an answer within 5 s, not a wait for the body")
+        .expect("read");
+    String::from_utf8_lossy(&buf[..n]).into_owned()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn bombs_mislabelled_bodies_and_huge_declarations_are_refused_up_front() {
+    // Default limits: the defaults must be safe without flags.
+    let mut server = Server::start(&[]);
+    let (s, b) = post(&server, "", Some("image/png"), kitti_png("000001")).await;
+    assert_eq!(s, 200, "{b}");
+    let before = peak_rss_kb(server.pid());
+
+    // An 8000×8000 PNG compresses to a few hundred kB and is within --max-pixels, but decoding
+    // it would take over 380 MB: refused from its header, the memory never taken.
+    let bomb = image::RgbImage::from_pixel(8000, 8000, image::Rgb([90, 90, 90]));
+    let mut bomb_png = Vec::new();
+    bomb.write_to(&mut std::io::Cursor::new(&mut bomb_png), image::ImageFormat::Png).expect("PNG encodes");
+    drop(bomb);
+    assert!(bomb_png.len() < 16 * 1024 * 1024);
+    let (s, b) = post(&server, "", Some("image/png"), bomb_png).await;
+    assert_error(s, &b, 400, "image_too_large", "--max-decode-bytes");
+    let grown_mb = (peak_rss_kb(server.pid()) as f64 - before as f64) / 1024.0;
+    eprintln!("peak memory grew {grown_mb:.0} MB on the bomb");
+    assert!(grown_mb < 64.0, "the bomb was decoded: peak memory grew {grown_mb:.0} MB");
+
+    // A BMP declared as PNG: the declared type must match the bytes.
+    let mut bmp = Vec::new();
+    image::RgbImage::from_pixel(64, 48, image::Rgb([1, 2, 3]))
+        .write_to(&mut std::io::Cursor::new(&mut bmp), image::ImageFormat::Bmp)
+        .expect("BMP encodes");
+    let (s, b) = post(&server, "", Some("image/png"), bmp.clone()).await;
+    assert_error(s, &b, 415, "unsupported_media_type", "the body is image/bmp");
+    let (s, b) = post(&server, "", Some("image/jpeg"), kitti_png("000001")).await;
+    assert_error(s, &b, 415, "unsupported_media_type", "says image/jpeg but the body is image/png");
+
+    // 17 MiB announced with `Expect: 100-continue`: 413 straight away, no `100 Continue`.
+    let head = raw_response_head(
+        &server,
+        b"POST /v1/detect HTTP/1.1\r\nHost: x\r\nContent-Type: image/png\r\nContent-Length: 17825792\r\nExpect: 100-continue\r\n\r\n",
+    )
+    .await;
+    assert!(head.starts_with("HTTP/1.1 413"), "{head}");
+    // An absurd Content-Length is not waited on.
+    let head = raw_response_head(
+        &server,
+        b"POST /v1/detect HTTP/1.1\r\nHost: x\r\nContent-Type: image/png\r\nContent-Length: 99999999999\r\n\r\n\x89PNG",
+    )
+    .await;
+    assert!(head.starts_with("HTTP/1.1 413"), "{head}");
+    // Within the limit, `Expect: 100-continue` is answered with 100 and the frame is served.
+    let png = kitti_png("000001");
+    let r = reqwest::Client::new()
+        .post(server.url("/v1/detect"))
+        .header("content-type", "image/png")
+        .header("expect", "100-continue")
+        .body(png)
+        .send()
+        .await
+        .expect("POST");
+    assert_eq!(r.status(), 200);
+
+    assert!(server.alive());
+}
