@@ -172,9 +172,11 @@ paths:
         the oldest waiting frame and reports it in a `dropped` message; `mode=lossless` stops
         reading until there is room, so TCP slows the client. A client that sends a close frame
         still gets the replies to what it sent, then a close frame (1000). On server shutdown the
-        server stops reading, answers the frames it accepted, and closes with 1001. A message over
-        --max-body-bytes, or a client that does not read a reply within --io-timeout, ends the
-        stream.
+        server stops reading, answers the frames it accepted, and closes with 1001. A message or
+        frame header over --max-body-bytes closes with 1009, a protocol violation (an unmasked
+        frame, a reserved opcode or RSV bit) with 1002, a text message that is not UTF-8 with
+        1007, and a stream without a message for --stream-idle-timeout with 1001; a client that
+        does not read a reply within --io-timeout loses the stream.
 
         Each stream has its own schedule (`[schedule]` in the configuration, `--schedule`): by
         default the depth net and the full-frame detector run every 800 ms of stream time, and in
@@ -225,6 +227,9 @@ paths:
                       http_queue: { type: integer }
                       stream_queue: { type: integer }
                       io_timeout: { type: number }
+                      max_connections: { type: integer }
+                      header_timeout: { type: number }
+                      stream_idle_timeout: { type: number }
         "401": { description: Token missing or wrong., content: { application/json: { schema: { $ref: "#/components/schemas/Error" } } } }
   /healthz:
     get:

@@ -10,6 +10,7 @@
 
 pub mod error;
 pub mod http;
+pub mod listen;
 pub mod metrics;
 pub mod options;
 pub mod stream;
@@ -44,6 +45,14 @@ pub struct Settings {
     pub stream_queue: usize,
     #[serde(serialize_with = "seconds")]
     pub io_timeout: Duration,
+    /// Connections open at once; the next gets 503 `busy`.
+    pub max_connections: usize,
+    /// Time to send a request's headers, also the longest idle keep-alive.
+    #[serde(serialize_with = "seconds")]
+    pub header_timeout: Duration,
+    /// A stream with no message from the client this long is closed (1001).
+    #[serde(serialize_with = "seconds")]
+    pub stream_idle_timeout: Duration,
 }
 
 fn seconds<S: serde::Serializer>(d: &Duration, s: S) -> Result<S::Ok, S::Error> {
@@ -61,6 +70,9 @@ impl Default for Settings {
             http_queue: 32,
             stream_queue: 4,
             io_timeout: Duration::from_secs(30),
+            max_connections: 256,
+            header_timeout: Duration::from_secs(10),
+            stream_idle_timeout: Duration::from_secs(60),
         }
     }
 }
@@ -126,20 +138,23 @@ impl Server {
         let Server { app, workers } = self;
         let router = http::router(Arc::clone(&app));
         let shutdown_app = Arc::clone(&app);
-        let served = axum::serve(listener, router)
-            .with_graceful_shutdown(async move {
-                signal.await;
-                tracing::info!("shutting down: finishing accepted frames");
-                shutdown_app.shutting_down.store(true, std::sync::atomic::Ordering::SeqCst);
-                shutdown_app.shutdown.cancel();
-            })
-            .await;
+        tokio::spawn(async move {
+            signal.await;
+            tracing::info!("shutting down: finishing accepted frames");
+            shutdown_app.shutting_down.store(true, std::sync::atomic::Ordering::SeqCst);
+            shutdown_app.shutdown.cancel();
+        });
+        let limits = listen::ConnectionLimits { max_connections: app.settings.max_connections, header_timeout: app.settings.header_timeout };
+        let connections = TaskTracker::new();
+        listen::serve(listener, router, limits, app.shutdown.clone(), &connections).await;
+        connections.close();
+        connections.wait().await;
         app.streams.close();
         app.streams.wait().await;
         app.scheduler.close();
         // Joining blocks: keep it off the runtime's threads.
         let _ = tokio::task::spawn_blocking(move || workers.join()).await;
-        served.map_err(|source| ServerError::Io { context: "serving".into(), source })
+        Ok(())
     }
 }
 

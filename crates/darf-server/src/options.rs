@@ -51,6 +51,19 @@ pub struct ServerArgs {
     /// Seconds a client may take to send a request body or accept a message before it is dropped.
     #[arg(long, value_name = "SECONDS", default_value_t = 30)]
     pub io_timeout: u64,
+
+    /// Connections open at once (WebSocket streams included); the next one gets 503 `busy`.
+    #[arg(long, value_name = "N", default_value_t = 256, value_parser = clap::value_parser!(u32).range(1..))]
+    pub max_connections: u32,
+
+    /// Seconds a client has to send a request's headers; also how long a keep-alive connection
+    /// may sit idle.
+    #[arg(long, value_name = "SECONDS", default_value_t = 10, value_parser = clap::value_parser!(u64).range(1..))]
+    pub header_timeout: u64,
+
+    /// Seconds a stream may go without a message from the client before it is closed.
+    #[arg(long, value_name = "SECONDS", default_value_t = 60, value_parser = clap::value_parser!(u64).range(1..))]
+    pub stream_idle_timeout: u64,
 }
 
 impl ServerArgs {
@@ -69,6 +82,9 @@ impl ServerArgs {
             http_queue: self.http_queue.max(1),
             stream_queue: self.stream_queue as usize,
             io_timeout: Duration::from_secs(self.io_timeout.max(1)),
+            max_connections: self.max_connections as usize,
+            header_timeout: Duration::from_secs(self.header_timeout),
+            stream_idle_timeout: Duration::from_secs(self.stream_idle_timeout),
         })
     }
 }

@@ -18,8 +18,9 @@ use std::time::Instant;
 use axum::body::Bytes;
 use axum::extract::rejection::QueryRejection;
 use axum::extract::ws::rejection::WebSocketUpgradeRejection;
-use axum::extract::ws::{CloseFrame, Message, Utf8Bytes, WebSocket, WebSocketUpgrade};
+use axum::extract::ws::{close_code, CloseFrame, Message, Utf8Bytes, WebSocket, WebSocketUpgrade};
 use axum::extract::{Query, State};
+use axum::Extension;
 use axum::http::StatusCode;
 use axum::response::{IntoResponse, Response};
 use darf_core::schedule::Scheduler;
@@ -31,6 +32,7 @@ use tokio::sync::oneshot;
 
 use crate::error::{ApiError, FrameError};
 use crate::http::{parse_query, FrameQuery};
+use crate::listen::ConnectionSlot;
 use crate::metrics::Queued;
 use crate::workers::{Job, SourceHandle, StreamSchedule, SubmitError};
 use crate::App;
@@ -67,6 +69,7 @@ enum Outgoing<'a> {
 /// Handles the upgrade request: query and token were checked before the socket opens.
 pub async fn upgrade(
     State(app): State<Arc<App>>,
+    slot: Option<Extension<ConnectionSlot>>,
     query: Result<Query<FrameQuery>, QueryRejection>,
     ws: Result<WebSocketUpgrade, WebSocketUpgradeRejection>,
 ) -> Response {
@@ -99,7 +102,13 @@ pub async fn upgrade(
     let tracker = app.streams.clone();
     ws.max_message_size(limit)
         .max_frame_size(limit)
-        .on_upgrade(move |socket| tracker.track_future(run(app, socket, mode, options)))
+        .on_upgrade(move |socket| {
+            tracker.track_future(async move {
+                // The stream keeps its connection's place among --max-connections.
+                let _slot = slot;
+                run(app, socket, mode, options).await
+            })
+        })
 }
 
 /// A frame accepted from the client and not yet answered.
@@ -126,6 +135,8 @@ enum End {
     Done { going_away: bool },
     /// The client vanished or stopped reading: nothing more can be sent.
     Gone,
+    /// The client broke the protocol, sent too much or went quiet: closed with this code.
+    Refused { code: u16, reason: String },
 }
 
 async fn run(app: Arc<App>, socket: WebSocket, mode: Mode, options: FrameOptions) {
@@ -143,6 +154,7 @@ async fn run(app: Arc<App>, socket: WebSocket, mode: Mode, options: FrameOptions
     let mut reading = true;
     let mut going_away = false;
     let started = Instant::now();
+    let mut last_message = tokio::time::Instant::now();
     let schedule: StreamSchedule = Arc::new(Mutex::new(Scheduler::new(&app.config.schedule, &app.config.tracker)));
 
     let end = loop {
@@ -168,11 +180,16 @@ async fn run(app: Arc<App>, socket: WebSocket, mode: Mode, options: FrameOptions
             break End::Done { going_away };
         }
         let can_read = reading && (mode == Mode::RealTime || pending.len() < capacity);
+        let idle = reading && in_flight.is_none() && pending.is_empty();
         tokio::select! {
             biased;
             _ = app.shutdown.cancelled(), if reading => {
                 reading = false;
                 going_away = true;
+            }
+            _ = tokio::time::sleep_until(last_message + app.settings.stream_idle_timeout), if idle => {
+                let reason = format!("no message for {} s", app.settings.stream_idle_timeout.as_secs());
+                break End::Refused { code: axum::extract::ws::close_code::AWAY, reason };
             }
             outcome = async {
                 match in_flight.as_mut() {
@@ -216,8 +233,9 @@ async fn run(app: Arc<App>, socket: WebSocket, mode: Mode, options: FrameOptions
                     break End::Gone;
                 }
             }
-            message = incoming.next(), if can_read => match message {
-                None | Some(Err(_)) => break End::Gone,
+            message = incoming.next(), if can_read => match message.inspect(|_| last_message = tokio::time::Instant::now()) {
+                None => break End::Gone,
+                Some(Err(e)) => break refusal(e).unwrap_or(End::Gone),
                 Some(Ok(Message::Close(_))) => {
                     // The client sends no more; it still gets the answers to what it sent.
                     reading = false;
@@ -258,6 +276,19 @@ async fn run(app: Arc<App>, socket: WebSocket, mode: Mode, options: FrameOptions
     };
 
     let left: Vec<Value> = dropped.into_iter().chain(pending.drain(..).map(|p| p.id)).collect();
+    if let End::Refused { code, reason } = &end {
+        tracing::debug!(stream = %name, code, %reason, "stream refused");
+        if !left.is_empty() {
+            let _ = send(&app, &mut sink, &Outgoing::Dropped { ids: &left, reason: "closing" }).await;
+        }
+        // A close frame's reason fits in 123 bytes.
+        let mut cut = reason.len().min(123);
+        while !reason.is_char_boundary(cut) {
+            cut -= 1;
+        }
+        let close = CloseFrame { code: *code, reason: Utf8Bytes::from(&reason[..cut]) };
+        let _ = tokio::time::timeout(app.settings.io_timeout, sink.send(Message::Close(Some(close)))).await;
+    }
     if let End::Done { going_away } = end {
         if !left.is_empty() {
             let _ = send(&app, &mut sink, &Outgoing::Dropped { ids: &left, reason: "closing" }).await;
@@ -272,6 +303,23 @@ async fn run(app: Arc<App>, socket: WebSocket, mode: Mode, options: FrameOptions
     drop(source);
     app.metrics.active_streams.dec();
     tracing::debug!(stream = %name, frames = seq, "stream closed");
+}
+
+/// The close a read error calls for (RFC 6455 §7.4.1); `None` where the connection itself is
+/// gone and nothing can be sent.
+fn refusal(error: axum::Error) -> Option<End> {
+    use tungstenite::error::{CapacityError, Error};
+    let error = error.into_inner().downcast::<Error>().ok()?;
+    let (code, reason) = match *error {
+        Error::Capacity(CapacityError::MessageTooLong { size, max_size }) => {
+            (close_code::SIZE, format!("message of {size} bytes, over the {max_size} this server takes"))
+        }
+        Error::Capacity(e) => (close_code::SIZE, e.to_string()),
+        Error::Utf8(_) => (close_code::INVALID, "text message is not valid UTF-8".to_owned()),
+        Error::Protocol(e) => (close_code::PROTOCOL, e.to_string()),
+        _ => return None,
+    };
+    Some(End::Refused { code, reason })
 }
 
 fn submit(

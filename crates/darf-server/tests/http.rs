@@ -242,8 +242,7 @@ fn peak_rss_kb(pid: u32) -> u64 {
 /// The head of the first response on a raw connection after sending `request`.
 async fn raw_response_head(server: &Server, request: &[u8]) -> String {
     use tokio::io::{AsyncReadExt, AsyncWriteExt};
-    let addr = server.url("").trim_start_matches("http://").trim_end_matches('/').to_owned();
-    let mut socket = tokio::net::TcpStream::connect(addr).await.expect("connect");
+    let mut socket = tokio::net::TcpStream::connect(&server.addr).await.expect("connect");
     socket.write_all(request).await.expect("send");
     let mut buf = vec![0u8; 4096];
     let n = tokio::time::timeout(std::time::Duration::from_secs(5), socket.read(&mut buf))
