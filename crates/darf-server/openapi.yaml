@@ -187,7 +187,8 @@ paths:
         depth), applied to the results in order: detections get a `track_id` (from 1 in each stream, never reused
         within it), the smoothed `distance_m`, `closing_speed_mps` and `ttc_s`. Its clock is the
         client's `timestamp_ms` for each frame, or else the time the server received the frame
-        since the stream opened; send timestamps for every frame or for none. Frames dropped in
+        since the stream opened; the first frame decides which, and a later frame with the other
+        clock gets a `bad_timestamp` error in its turn. Frames dropped in
         real-time mode never reach the tracker (the next step is longer), and a frame answered
         with an error leaves it unchanged. A track unmatched for longer than `tracker.max_age_s`
         of stream time (1 s by default) ends.

@@ -121,6 +121,8 @@ struct Pending {
     received_s: f64,
     bytes: Bytes,
     queued: Queued,
+    /// Why the frame gets an error instead of a result, decided on arrival.
+    refused: Option<String>,
 }
 
 struct InFlight {
@@ -155,11 +157,22 @@ async fn run(app: Arc<App>, socket: WebSocket, mode: Mode, options: FrameOptions
     let mut going_away = false;
     let started = Instant::now();
     let mut last_message = tokio::time::Instant::now();
+    // Whether the stream runs on the client's timestamps (decided by its first frame).
+    let mut clock: Option<bool> = None;
     let schedule: StreamSchedule = Arc::new(Mutex::new(Scheduler::new(&app.config.schedule, &app.config.tracker)));
 
     let end = loop {
         if in_flight.is_none() {
             if let Some(frame) = pending.pop_front() {
+                if let Some(detail) = frame.refused {
+                    // Answered in its turn, so replies stay in order.
+                    app.metrics.frames.with_label_values(&["stream", "error"]).inc();
+                    let msg = Outgoing::Error { id: Some(&frame.id), timestamp_ms: frame.timestamp_ms, error: "bad_timestamp", detail };
+                    if send(&app, &mut sink, &msg).await.is_err() {
+                        break End::Gone;
+                    }
+                    continue;
+                }
                 match submit(&app, &source, &name, frame, options, &schedule) {
                     Ok(f) => in_flight = Some(f),
                     Err((id, ts)) => {
@@ -252,13 +265,23 @@ async fn run(app: Arc<App>, socket: WebSocket, mode: Mode, options: FrameOptions
                 Some(Ok(Message::Binary(bytes))) => {
                     let m = meta.take();
                     let id = m.as_ref().and_then(|m| m.id.clone()).unwrap_or_else(|| Value::from(seq));
+                    let timestamp_ms = m.and_then(|m| m.timestamp_ms);
+                    // One clock per stream, set by its first frame: the client's timestamps
+                    // and arrival times do not mix.
+                    let client_clock = *clock.get_or_insert(timestamp_ms.is_some());
+                    let refused = match (client_clock, timestamp_ms.is_some()) {
+                        (true, false) => Some("this stream's first frame had a timestamp_ms, this one has none: a stream keeps one clock".to_owned()),
+                        (false, true) => Some("this stream's first frame had no timestamp_ms, so it runs on arrival times: a stream keeps one clock".to_owned()),
+                        _ => None,
+                    };
                     let frame = Pending {
                         id,
-                        timestamp_ms: m.and_then(|m| m.timestamp_ms),
+                        timestamp_ms,
                         seq,
                         received_s: started.elapsed().as_secs_f64(),
                         bytes,
                         queued: Queued::new(&app.metrics.queue_depth),
+                        refused,
                     };
                     seq += 1;
                     if pending.len() >= capacity {
@@ -330,7 +353,7 @@ fn submit(
     options: FrameOptions,
     schedule: &StreamSchedule,
 ) -> Result<InFlight, (Value, Option<Number>)> {
-    let Pending { id, timestamp_ms, seq, received_s, bytes, queued } = frame;
+    let Pending { id, timestamp_ms, seq, received_s, bytes, queued, .. } = frame;
     let (reply, result) = oneshot::channel();
     // The stream's clock: the client's timestamps, else the arrival times.
     let t = timestamp_ms.as_ref().and_then(Number::as_f64).map_or(received_s, |ms| ms / 1e3);

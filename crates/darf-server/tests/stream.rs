@@ -9,6 +9,17 @@ use futures_util::{SinkExt, StreamExt};
 use serde_json::Value;
 use tokio_tungstenite::tungstenite::Message;
 
+/// The next JSON message, skipping pings.
+async fn next(ws: &mut common::Ws) -> Value {
+    loop {
+        match tokio::time::timeout(Duration::from_secs(120), ws.next()).await.expect("reply").expect("open").expect("ok") {
+            Message::Text(t) => return serde_json::from_str(&t).expect("JSON"),
+            Message::Close(c) => panic!("stream closed: {c:?}"),
+            _ => {}
+        }
+    }
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn video_frames_over_one_stream_come_back_in_order() {
     let server = Server::start(&["--stream-queue", "64"]);
@@ -98,16 +109,6 @@ async fn bad_messages_get_errors_and_the_stream_stays_open() {
     let server = Server::start(&[]);
     let good = to_jpeg(&kitti_png("000003"));
     let mut ws = connect(&server.ws_url("/v1/stream"), None).await.expect("connect");
-    let next = async |ws: &mut common::Ws| -> Value {
-        loop {
-            match tokio::time::timeout(Duration::from_secs(120), ws.next()).await.expect("reply").expect("open").expect("ok") {
-                Message::Text(t) => return serde_json::from_str(&t).expect("JSON"),
-                Message::Close(c) => panic!("stream closed: {c:?}"),
-                _ => {}
-            }
-        }
-    };
-
     for bad in ["not json", r#"{"id": [1, 2]}"#, r#"{"id": 1, "colour": "red"}"#] {
         ws.send(Message::Text(bad.into())).await.expect("send");
         let msg = next(&mut ws).await;
@@ -129,11 +130,14 @@ async fn bad_messages_get_errors_and_the_stream_stays_open() {
         assert_eq!((msg["type"].as_str(), msg["id"].as_str(), msg["error"].as_str()), (Some("error"), Some(id), Some("bad_image")), "{msg}");
         assert!(msg["detail"].as_str().is_some_and(|d| d.contains(detail)), "{msg}");
     }
-    // Still open, still working; a frame without a text message gets its sequence number as id.
+    // Still open; a frame without a text message gets its sequence number as id, and here an
+    // error: the stream runs on the client's timestamps, and a frame without one would mix in
+    // its arrival time.
     ws.send(Message::Binary(good.clone().into())).await.expect("send");
     let msg = next(&mut ws).await;
-    assert_eq!(msg["type"], "result", "{msg}");
+    assert_eq!((msg["type"].as_str(), msg["error"].as_str()), (Some("error"), Some("bad_timestamp")), "{msg}");
     assert_eq!(msg["id"], 4, "{msg}");
+    assert!(msg["detail"].as_str().is_some_and(|d| d.contains("one clock")), "{msg}");
     assert!(msg["timestamp_ms"].is_null());
 
     // A frame whose time does not come after the last one's gets an error, and the next does not.
@@ -178,4 +182,25 @@ async fn a_vanished_client_frees_its_stream() {
         assert!(Instant::now() < deadline, "stream resources not freed:\n{text}");
         tokio::time::sleep(Duration::from_millis(50)).await;
     }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_stream_on_arrival_times_refuses_client_timestamps_in_order() {
+    let server = Server::start(&["--stream-queue", "8"]);
+    let good = to_jpeg(&kitti_png("000010"));
+    let mut ws = connect(&server.ws_url("/v1/stream?mode=lossless"), None).await.expect("connect");
+    // No timestamp first: the stream runs on arrival times. A timestamped frame sent right
+    // behind it is refused, and its answer still comes in its turn.
+    ws.send(Message::Binary(good.clone().into())).await.expect("send");
+    ws.send(Message::Text(r#"{"id": "stamped", "timestamp_ms": 123}"#.into())).await.expect("send");
+    ws.send(Message::Binary(good.clone().into())).await.expect("send");
+    ws.send(Message::Binary(good.into())).await.expect("send");
+    let mut answers = Vec::new();
+    while answers.len() < 3 {
+        let msg = next(&mut ws).await;
+        answers.push((msg["id"].to_string(), msg["type"].as_str().unwrap_or("").to_owned(), msg["error"].as_str().unwrap_or("").to_owned()));
+    }
+    assert_eq!(answers[0], ("0".into(), "result".into(), String::new()), "{answers:?}");
+    assert_eq!(answers[1], ("\"stamped\"".into(), "error".into(), "bad_timestamp".into()), "{answers:?}");
+    assert_eq!(answers[2], ("2".into(), "result".into(), String::new()), "{answers:?}");
 }
