@@ -191,10 +191,12 @@ fn kitti_tracking(args: CommonArgs) -> Result<std::process::ExitCode> {
     })?;
     let tracked = &run.frames;
     bar.finish_and_clear();
-    if let Some(e) = broke_off {
-        return Err(e.context(format!("{video}: the video broke off after {} frame(s)", tracked.len())));
+    ensure!(!tracked.is_empty(), "{video}: no frame could be decoded{}", broke_off.as_ref().map_or(String::new(), |e| format!(" ({e:#})")));
+    // A video cut short is scored on the frames it has, as `darf-cli` would run them.
+    let broke_off = broke_off.map(|e| format!("the video broke off after {} frame(s): {e:#}; only those are scored", tracked.len()));
+    if let Some(note) = &broke_off {
+        eprintln!("warning: {video}: {note}");
     }
-    ensure!(!tracked.is_empty(), "{video}: no frame could be decoded");
     let accuracy = evaluate_tracking(&labels, tracked, &TrackingEvalOptions::default());
     let detector_ms = run.detector_ms_per_frame.unwrap_or(f64::NAN);
     let report = TrackingCostReport {
@@ -209,6 +211,7 @@ fn kitti_tracking(args: CommonArgs) -> Result<std::process::ExitCode> {
         depth_ratio: run.depth_ms_per_frame / detector_ms,
         runs: run.counts,
         camera: stream.camera_estimate().cloned().map(|estimate| darf_core::eval::CameraCheck::new(estimate, &camera)),
+        broke_off,
         accuracy,
     };
     print_report(args.json, &report, || report.table())?;
@@ -240,6 +243,9 @@ struct TrackingCostReport {
     /// With --self-calibrate: the camera found by the end, against the sequence's.
     #[serde(skip_serializing_if = "Option::is_none")]
     camera: Option<darf_core::eval::CameraCheck>,
+    /// Where the video broke off before its end, and how much of it was scored.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    broke_off: Option<String>,
     #[serde(flatten)]
     accuracy: darf_core::eval::mot::TrackingReport,
 }

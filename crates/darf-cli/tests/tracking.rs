@@ -67,6 +67,27 @@ fn eval_kitti_tracking_names_what_is_missing() {
     assert!(err.contains("--no-track") && err.contains("nothing to evaluate"), "{err}");
 }
 
+#[test]
+fn eval_kitti_tracking_scores_a_cut_off_video_on_the_frames_it_has() {
+    let dir = tempfile::tempdir().unwrap();
+    let bytes = std::fs::read(sequence().join("video.mp4")).unwrap();
+    std::fs::write(dir.path().join("video.mp4"), &bytes[..bytes.len() / 3]).unwrap();
+    for sub in ["label_02", "calib"] {
+        std::fs::create_dir(dir.path().join(sub)).unwrap();
+        std::fs::copy(sequence().join(sub).join("0000.txt"), dir.path().join(sub).join("0000.txt")).unwrap();
+    }
+    let out = darf_sub(&["eval", "kitti-tracking"], &[dir.path().to_str().unwrap(), "--json", "-q"]);
+    let err = stderr(&out);
+    assert!(out.status.success(), "{err}");
+    assert!(err.contains("broke off") && err.contains("only those are scored"), "{err}");
+    let v: Value = serde_json::from_slice(&out.stdout).unwrap();
+    let frames = v["frames"].as_u64().unwrap();
+    assert!((10..154).contains(&frames), "{frames} frames scored");
+    assert!(v["broke_off"].as_str().is_some_and(|b| b.contains(&format!("after {frames} frame"))), "{v}");
+    // Labels past the break are not counted as misses: recall stays that of the frames run.
+    assert!(v["recall"].as_f64().unwrap() > 0.3, "{v}");
+}
+
 /// Each frame's detections of `class`, as `darf-cli VIDEO --jsonl -` reports them.
 fn detections(extra: &[&str], class: &str) -> Vec<Vec<Value>> {
     let video = shared().join("data/video/test_video.mp4");
