@@ -393,3 +393,41 @@ async fn send(app: &App, sink: &mut futures_util::stream::SplitSink<WebSocket, M
         _ => Err(()),
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+
+    fn cases() -> u32 {
+        std::env::var("DARF_FUZZ_CASES").ok().and_then(|v| v.parse().ok()).unwrap_or(256)
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig { cases: cases(), failure_persistence: None, ..ProptestConfig::default() })]
+
+        /// Any text message is a frame's metadata or a clear error, never a panic.
+        #[test]
+        fn text_messages(text in "\\PC{0,120}", id in any::<i64>(), ms in any::<f64>()) {
+            if let Ok(meta) = parse_meta(&text) {
+                prop_assert!(meta.id.as_ref().is_none_or(|id| id.is_string() || id.is_number()));
+            }
+            let json = format!(r#"{{"id": {id}, "timestamp_ms": {ms}}}"#);
+            let _ = parse_meta(&json);
+        }
+
+        /// Any query string is options or a 400 naming what is wrong.
+        #[test]
+        fn query_strings(query in "[a-z_=&%0-9.\\-]{0,60}", raw in "\\PC{0,60}") {
+            for q in [query, raw] {
+                let Ok(uri) = format!("/v1/detect?{q}").parse::<axum::http::Uri>() else { continue };
+                let parsed = Query::<FrameQuery>::try_from_uri(&uri).map_err(|e| e.body_text());
+                if let Ok(Query(options)) = parsed {
+                    if let Ok(o) = options.frame_options() {
+                        prop_assert!(o.confidence.is_none_or(|c| (0.0..=1.0).contains(&c)));
+                    }
+                }
+            }
+        }
+    }
+}
