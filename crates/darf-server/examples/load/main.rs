@@ -7,6 +7,12 @@
 //! ```text
 //! cargo run --release -p darf-server --example load -- --addr 127.0.0.1:8080 --streams 4 --frames 20 --repeat 3
 //! ```
+//!
+//! `--soak SECONDS` instead mixes, for that long, paced streams and HTTP clients sending good
+//! frames, a client cycling through bad requests (garbage, mislabelled and oversized bodies, a
+//! decompression bomb, bad queries, WebSocket protocol abuse, a mixed-clock stream) and slow
+//! clients (headers a byte at a time, idle sockets), and reports every `--report-every` seconds
+//! what was served, the errors by kind, latency p50/p99 and the server's resident memory.
 
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
@@ -44,6 +50,12 @@ struct Args {
     /// Bearer token, if the server wants one.
     #[arg(long, env = "DARF_TOKEN")]
     token: Option<String>,
+    /// Mix good, bad and slow clients for this many seconds instead (see the module docs).
+    #[arg(long, value_name = "SECONDS")]
+    soak: Option<u64>,
+    /// With --soak: seconds between reports.
+    #[arg(long, default_value_t = 60)]
+    report_every: u64,
 }
 
 #[derive(Default)]
@@ -58,6 +70,9 @@ struct StreamStats {
 async fn main() -> Result<()> {
     let args = Args::parse();
     let frames = load_frames(&args.frames_dir)?;
+    if let Some(seconds) = args.soak {
+        return soak::run(&args, frames, Duration::from_secs(seconds)).await;
+    }
     println!(
         "{} streams × {} frames × {} runs, mode {}, {} fps per stream, {} distinct frames from {}",
         args.streams,
@@ -162,6 +177,8 @@ async fn stream(url: &str, token: Option<&str>, frames: Vec<Vec<u8>>, fps: f64) 
     }
     Ok(stats)
 }
+
+mod soak;
 
 async fn resident_memory(args: &Args) -> Result<f64> {
     let text = reqwest::get(format!("http://{}/metrics", args.addr)).await?.text().await?;
