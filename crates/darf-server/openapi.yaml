@@ -74,8 +74,8 @@ components:
               distance_raw_m: { type: [number, "null"], description: "This frame's own distance, before smoothing: from the depth map, or on a stream frame without depth the one the track's box scale carries; null for predicted boxes." }
               distance_sigma_m: { type: number, minimum: 0, description: "One sigma of `distance_raw_m`, m, from the ranging method's error measured at that distance; absent for relative-depth methods and on frames without depth." }
               track_id: { type: [integer, "null"], minimum: 1, description: "Stream only: from 1 in each stream, stable for the object's life and never reused within the stream; null until the track is confirmed, with --no-track, and always for /v1/detect." }
-              closing_speed_mps: { type: [number, "null"], description: "Speed towards the camera, m/s, positive when approaching; null when not tracked." }
-              ttc_s: { type: [number, "null"], description: "Time to collision, s, only while closing; null otherwise." }
+              closing_speed_mps: { type: [number, "null"], description: "Speed towards the camera, m/s, positive when approaching; null when not tracked, and while the track has fewer than two distances (or has had none for tracker.max_age_s)." }
+              ttc_s: { type: [number, "null"], description: "Time to collision, s, only while closing (and never beside a closing_speed_mps under tracker.min_closing_speed_mps); null otherwise." }
               ttc_source: { enum: [range, scale, fused, null], description: "What ttc_s came from: the range filter, the box's growth, or both." }
               predicted: { type: boolean, description: "Stream only, true: not detected on this frame but predicted by its track, as the detector did not look there (a far, slow object between keyframes); box, distance, speed and TTC are the track's prediction." }
         ranging:

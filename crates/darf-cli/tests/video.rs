@@ -267,6 +267,58 @@ fn a_text_file_named_mp4_is_refused_at_once() {
 }
 
 #[test]
+fn a_video_with_a_corrupt_middle_goes_on_past_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut bytes = std::fs::read(test_video()).unwrap();
+    // 4 kB of noise in the middle of the picture data, as a bad sector or a broken copy leaves.
+    let mid = bytes.len() / 2;
+    let mut x = 0x2545_f491u32;
+    for b in &mut bytes[mid..mid + 4096] {
+        x ^= x << 13;
+        x ^= x >> 17;
+        x ^= x << 5;
+        *b = x as u8;
+    }
+    let video = dir.path().join("scratched.mp4");
+    std::fs::write(&video, &bytes).unwrap();
+    let (jsonl, mp4) = (dir.path().join("out.jsonl"), dir.path().join("out.mp4"));
+    let out = darf(&[video.to_str().unwrap(), "--jsonl", jsonl.to_str().unwrap(), "--out-video", mp4.to_str().unwrap(), "-q"]);
+    let err = stderr(&out);
+    assert!(!err.contains("panicked"), "{err}");
+    let results = lines(&jsonl);
+    let ok = results.iter().filter(|r| r.get("error").is_none()).count();
+    // Frames past the damage are processed: most of the clip comes through, each line whole.
+    assert!(ok >= 30 && results.len() <= 38, "{ok} results of {}: {err}", results.len());
+    assert!(results.iter().all(|r| r["frame"].is_u64()), "{results:?}");
+    let last = results.last().unwrap()["frame"].as_u64().unwrap();
+    assert!(last >= 35, "stopped at frame {last}: {err}");
+    assert_eq!(decoded_frames(&mp4).len(), ok);
+}
+
+#[test]
+fn a_zero_byte_file_and_a_stream_of_garbage_are_refused_clearly() {
+    let dir = tempfile::tempdir().unwrap();
+    for name in ["empty.mp4", "empty.png"] {
+        let path = dir.path().join(name);
+        std::fs::write(&path, b"").unwrap();
+        let out = darf(&[path.to_str().unwrap(), "-q"]);
+        let err = stderr(&out);
+        assert!(!out.status.success(), "{name}: {err}");
+        assert!(err.contains(name) && !err.contains("panicked"), "{name}: {err}");
+    }
+    // An HTTP "stream" whose bytes are noise: refused once FFmpeg has looked, not waited on.
+    let noise = dir.path().join("noise.bin");
+    std::fs::write(&noise, (0..200_000u32).map(|i| (i.wrapping_mul(2654435761) >> 13) as u8).collect::<Vec<_>>()).unwrap();
+    let url = serve(noise, None);
+    let started = std::time::Instant::now();
+    let out = darf(&[&url, "-q", "--timeout", "5"]);
+    let err = stderr(&out);
+    assert!(!out.status.success(), "{err}");
+    assert!(err.contains("clip.mp4") && !err.contains("panicked"), "{err}");
+    assert!(started.elapsed() < std::time::Duration::from_secs(30), "took {:?}", started.elapsed());
+}
+
+#[test]
 fn ctrl_c_stops_cleanly_with_outputs_closed() {
     let dir = tempfile::tempdir().unwrap();
     let (jsonl, mcap, mp4) = (dir.path().join("out.jsonl"), dir.path().join("out.mcap"), dir.path().join("out.mp4"));

@@ -134,7 +134,7 @@ impl Server {
 
     /// Serves until `signal` resolves, then shuts down gracefully: no new connections, HTTP
     /// requests and stream frames already accepted finish, streams get a close frame, workers exit.
-    pub async fn serve(self, listener: TcpListener, signal: impl Future<Output = ()> + Send + 'static) -> Result<(), ServerError> {
+    pub async fn serve(self, listener: Arc<TcpListener>, signal: impl Future<Output = ()> + Send + 'static) -> Result<(), ServerError> {
         let Server { app, workers } = self;
         let router = http::router(Arc::clone(&app));
         let shutdown_app = Arc::clone(&app);
@@ -146,7 +146,7 @@ impl Server {
         });
         let limits = listen::ConnectionLimits { max_connections: app.settings.max_connections, header_timeout: app.settings.header_timeout };
         let connections = TaskTracker::new();
-        listen::serve(listener, router, limits, app.shutdown.clone(), &connections).await;
+        listen::serve(&listener, router, limits, app.shutdown.clone(), &connections).await;
         connections.close();
         connections.wait().await;
         app.streams.close();

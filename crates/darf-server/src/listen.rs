@@ -36,7 +36,7 @@ pub struct ConnectionLimits {
 
 /// Serves `router` on `listener` until `shutdown` is cancelled; connections still open then
 /// finish their requests and close, tracked by `connections`.
-pub async fn serve(listener: TcpListener, router: Router, limits: ConnectionLimits, shutdown: CancellationToken, connections: &TaskTracker) {
+pub async fn serve(listener: &TcpListener, router: Router, limits: ConnectionLimits, shutdown: CancellationToken, connections: &TaskTracker) {
     let slots = Arc::new(Semaphore::new(limits.max_connections.max(1)));
     let mut http = hyper::server::conn::http1::Builder::new();
     http.timer(TokioTimer::new()).header_read_timeout(Some(limits.header_timeout)).keep_alive(true);
@@ -79,6 +79,38 @@ pub async fn serve(listener: TcpListener, router: Router, limits: ConnectionLimi
                 tracing::debug!("connection ended: {e}");
             }
         });
+    }
+}
+
+/// Answers connections while the models load: `/healthz` 200, anything else 503 `not_ready`.
+pub struct Loading {
+    stop: CancellationToken,
+    task: tokio::task::JoinHandle<()>,
+}
+
+impl Loading {
+    pub fn start(listener: Arc<TcpListener>, settings: &crate::Settings) -> Loading {
+        let limits = ConnectionLimits { max_connections: settings.max_connections, header_timeout: settings.header_timeout };
+        let router = Router::new()
+            .route("/healthz", axum::routing::get(|| async { axum::Json(serde_json::json!({ "status": "ok" })) }))
+            .fallback(|| async {
+                crate::ApiError::new(axum::http::StatusCode::SERVICE_UNAVAILABLE, "not_ready", "the models are still loading; retry shortly")
+            });
+        let stop = CancellationToken::new();
+        let token = stop.clone();
+        let task = tokio::spawn(async move {
+            let connections = TaskTracker::new();
+            serve(&listener, router, limits, token, &connections).await;
+            connections.close();
+            connections.wait().await;
+        });
+        Loading { stop, task }
+    }
+
+    /// Stops accepting; connections already open finish their requests and close.
+    pub async fn stop(self) {
+        self.stop.cancel();
+        let _ = self.task.await;
     }
 }
 

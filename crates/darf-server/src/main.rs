@@ -30,12 +30,17 @@ fn run(args: ServerArgs) -> anyhow::Result<()> {
     listener.set_nonblocking(true).context("cannot make the listening socket non-blocking")?;
     let settings = args.settings().map_err(anyhow::Error::msg)?;
     let workers = settings.workers;
-    let server = Server::start(config, settings).context("cannot start the inference workers")?;
 
     let runtime = tokio::runtime::Builder::new_multi_thread().enable_all().build().context("cannot start the async runtime")?;
     runtime.block_on(async move {
-        let listener = tokio::net::TcpListener::from_std(listener).context("cannot register the listening socket")?;
+        let listener = std::sync::Arc::new(tokio::net::TcpListener::from_std(listener).context("cannot register the listening socket")?);
         let addr = listener.local_addr().context("cannot read the listening address")?;
+        // While the models load, connections are answered (503 `not_ready`, /healthz 200)
+        // instead of waiting in the backlog.
+        let loading = darf_server::listen::Loading::start(std::sync::Arc::clone(&listener), &settings);
+        let server = tokio::task::spawn_blocking(move || Server::start(config, settings)).await.context("loading the models")?;
+        loading.stop().await;
+        let server = server.context("cannot start the inference workers")?;
         tracing::info!(%addr, workers, "models loaded; serving");
         // One line on stdout so scripts (and the tests) learn the port when --listen used port 0.
         let mut stdout = std::io::stdout();

@@ -161,3 +161,49 @@ async fn websocket_abuse_gets_the_close_code_rfc_6455_names() {
     let health = reqwest::get(server.url("/healthz")).await.expect("healthz");
     assert_eq!(health.status(), 200);
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn while_the_models_load_connections_are_answered_not_left_in_the_backlog() {
+    use std::io::BufRead;
+    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let addr = format!("127.0.0.1:{port}");
+    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_darf-server"))
+        .arg("--models")
+        .arg(common::shared().join("models"))
+        .args(["--listen", &addr, "--workers", "4", "--threads", "1"])
+        .env("RUST_LOG", "warn")
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let stdout = child.stdout.take().unwrap();
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        for line in std::io::BufReader::new(stdout).lines().map_while(Result::ok) {
+            if line.contains("listening on") {
+                let _ = tx.send(());
+            }
+        }
+    });
+    let client = reqwest::Client::builder().timeout(Duration::from_secs(2)).build().unwrap();
+    let (mut loading, mut health) = (0, 0);
+    let deadline = Instant::now() + Duration::from_secs(120);
+    while rx.try_recv().is_err() && Instant::now() < deadline {
+        if let Ok(r) = client.get(format!("http://{addr}/readyz")).send().await {
+            let status = r.status().as_u16();
+            let body: serde_json::Value = r.json().await.unwrap_or_default();
+            if status == 503 && body["error"] == "not_ready" && body["detail"].as_str().is_some_and(|d| d.contains("loading")) {
+                loading += 1;
+                let h = client.get(format!("http://{addr}/healthz")).send().await.expect("healthz while loading");
+                health += usize::from(h.status() == 200);
+            }
+        }
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    assert!(loading > 0 && health > 0, "no answer while loading ({loading} not_ready, {health} healthz)");
+    // Then it serves.
+    let r = client.get(format!("http://{addr}/readyz")).send().await.expect("readyz");
+    assert_eq!(r.status(), 200);
+    let _ = child.kill();
+    let _ = child.wait();
+}

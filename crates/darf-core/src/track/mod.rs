@@ -596,6 +596,10 @@ impl Track {
             Some(z) => rate * z >= f64::from(config.min_closing_speed_mps),
             None => rate >= f64::from(config.min_expansion_rate),
         };
+        // The box may be growing while the reported closing speed says the object recedes: no
+        // time to collision beside a speed away from the camera.
+        let receding = self.range.as_ref().and_then(RangeFilter::closing_speed).is_some_and(|v| v < f64::from(config.min_closing_speed_mps));
+        let closing = closing && !receding;
         let ttc = (1.0 / rate) as f32;
         (closing && rate > 0.0 && ttc.is_finite()).then_some((ttc, source))
     }
@@ -1104,6 +1108,24 @@ mod tests {
                 assert!(a.closing_speed_mps.unwrap() < -3.5, "{a:?}");
                 assert_eq!((a.ttc_s, a.ttc_source), (None, None));
                 assert_eq!((b.ttc_s, b.ttc_source), (None, None));
+            }
+        }
+    }
+
+    #[test]
+    fn a_growing_box_gives_no_ttc_beside_a_receding_distance() {
+        // The box grows (as a box swallowing a second object would) while the measured
+        // distance says the object moves away: the speed shown is negative, so no TTC.
+        let mut tracker = Tracker::new(TrackerConfig::default());
+        for k in 0..30 {
+            let t = k as f64 / FPS;
+            let z = 10.0 + 2.0 * t as f32;
+            let det = car(640.0, 360.0, FH / 10.0 * (1.0 + 0.3 * t as f32), 0.9, Some(z));
+            let info = tracker.update(t, &[det]);
+            if t >= 1.0 {
+                let info = only(&info);
+                assert!(info.closing_speed_mps.unwrap() < 0.0, "{info:?}");
+                assert_eq!((info.ttc_s, info.ttc_source), (None, None), "t {t}: {info:?}");
             }
         }
     }
