@@ -53,8 +53,9 @@ pub struct ServerArgs {
     pub io_timeout: u64,
 
     /// Connections open at once (WebSocket streams included); the next one gets 503 `busy`.
-    #[arg(long, value_name = "N", default_value_t = 256, value_parser = clap::value_parser!(u32).range(1..))]
-    pub max_connections: u32,
+    /// Default: 256, or the process's open-file limit less 32 where that is lower.
+    #[arg(long, value_name = "N", value_parser = clap::value_parser!(u32).range(1..))]
+    pub max_connections: Option<u32>,
 
     /// Seconds a client has to send a request's headers; also how long a keep-alive connection
     /// may sit idle.
@@ -82,9 +83,22 @@ impl ServerArgs {
             http_queue: self.http_queue.max(1),
             stream_queue: self.stream_queue as usize,
             io_timeout: Duration::from_secs(self.io_timeout.max(1)),
-            max_connections: self.max_connections as usize,
+            max_connections: self.max_connections.map_or_else(default_max_connections, |n| n as usize),
             header_timeout: Duration::from_secs(self.header_timeout),
             stream_idle_timeout: Duration::from_secs(self.stream_idle_timeout),
         })
     }
+}
+
+/// 256 connections, or fewer where the open-file limit would run out first: each connection is a
+/// file descriptor, and the models, logs and the listening socket need some of their own.
+fn default_max_connections() -> usize {
+    const RESERVED: u64 = 32;
+    let mut limit = libc::rlimit { rlim_cur: 0, rlim_max: 0 };
+    // SAFETY: getrlimit only writes the struct it is given.
+    let soft = if unsafe { libc::getrlimit(libc::RLIMIT_NOFILE, &mut limit) } == 0 { limit.rlim_cur } else { libc::RLIM_INFINITY };
+    if soft == libc::RLIM_INFINITY {
+        return 256;
+    }
+    (soft.saturating_sub(RESERVED) as usize).clamp(1, 256)
 }

@@ -162,15 +162,18 @@ async fn websocket_abuse_gets_the_close_code_rfc_6455_names() {
     assert_eq!(health.status(), 200);
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn while_the_models_load_connections_are_answered_not_left_in_the_backlog() {
+/// Starts `darf-server` on a port chosen here (so it can be reached before it says it is
+/// listening), under a shell's `ulimit -n` when given; a receiver that fires once it listens.
+fn spawn(args: &[&str], open_files: Option<u32>) -> (std::process::Child, String, std::sync::mpsc::Receiver<()>) {
     use std::io::BufRead;
     let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
     let addr = format!("127.0.0.1:{port}");
-    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_darf-server"))
-        .arg("--models")
-        .arg(common::shared().join("models"))
-        .args(["--listen", &addr, "--workers", "4", "--threads", "1"])
+    let models = common::shared().join("models");
+    let mut command = std::process::Command::new("sh");
+    let limit = open_files.map_or(String::new(), |n| format!("ulimit -n {n} && "));
+    command.arg("-c").arg(format!("{limit}exec \"$0\" \"$@\"")).arg(env!("CARGO_BIN_EXE_darf-server"));
+    command.arg("--models").arg(models).args(["--listen", &addr]).args(args);
+    let mut child = command
         .env("RUST_LOG", "warn")
         .stdout(std::process::Stdio::piped())
         .stderr(std::process::Stdio::null())
@@ -185,10 +188,16 @@ async fn while_the_models_load_connections_are_answered_not_left_in_the_backlog(
             }
         }
     });
+    (child, addr, rx)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn while_the_models_load_connections_are_answered_not_left_in_the_backlog() {
+    let (mut child, addr, listening) = spawn(&["--workers", "4", "--threads", "1"], None);
     let client = reqwest::Client::builder().timeout(Duration::from_secs(2)).build().unwrap();
     let (mut loading, mut health) = (0, 0);
     let deadline = Instant::now() + Duration::from_secs(120);
-    while rx.try_recv().is_err() && Instant::now() < deadline {
+    while listening.try_recv().is_err() && Instant::now() < deadline {
         if let Ok(r) = client.get(format!("http://{addr}/readyz")).send().await {
             let status = r.status().as_u16();
             let body: serde_json::Value = r.json().await.unwrap_or_default();
@@ -204,6 +213,34 @@ async fn while_the_models_load_connections_are_answered_not_left_in_the_backlog(
     // Then it serves.
     let r = client.get(format!("http://{addr}/readyz")).send().await.expect("readyz");
     assert_eq!(r.status(), 200);
+    let _ = child.kill();
+    let _ = child.wait();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn under_a_low_open_file_limit_idle_sockets_cannot_silence_the_server() {
+    // 64 file descriptors: by default the server then takes 32 connections, so 60 idle sockets
+    // leave it descriptors to answer with (with 256 it would sit out of descriptors until the
+    // header deadline cut them).
+    let (mut child, addr, listening) = spawn(&["--header-timeout", "4"], Some(64));
+    listening.recv_timeout(Duration::from_secs(120)).expect("the server starts under ulimit -n 64");
+    let mut idle = Vec::new();
+    for _ in 0..60 {
+        if let Ok(s) = TcpStream::connect(&addr).await {
+            idle.push(s);
+        }
+    }
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    let client = reqwest::Client::builder().timeout(Duration::from_secs(2)).build().unwrap();
+    let r = client.get(format!("http://{addr}/healthz")).send().await.expect("an answer, not a timeout");
+    let status = r.status().as_u16();
+    let body = r.text().await.unwrap_or_default();
+    assert!(status == 200 || (status == 503 && body.contains("--max-connections")), "{status} {body}");
+    // Once the header deadline has cut the idle sockets, it is healthy again.
+    tokio::time::sleep(Duration::from_millis(4500)).await;
+    let r = client.get(format!("http://{addr}/healthz")).send().await.expect("healthz");
+    assert_eq!(r.status(), 200);
+    drop(idle);
     let _ = child.kill();
     let _ = child.wait();
 }
