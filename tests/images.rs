@@ -156,3 +156,23 @@ fn per_frame_options_override_the_configuration() {
     let bad = darf_core::FrameOptions { confidence: Some(1.5), ..Default::default() };
     assert!(pipeline.process_with(&frame, 0, "bus.jpg", &bad).is_err());
 }
+
+#[test]
+fn labels_on_crowded_frames_never_cover_each_other() {
+    // Street scenes with many objects: the Dhaka pictures, a crowded bus stop, KITTI's city.
+    let mut pipeline = Pipeline::new(&config()).unwrap();
+    let mut labelled = 0;
+    for path in ["south_asia/pic1.jpg", "south_asia/pic2.jpg", "south_asia/pic3.jpg", "street/bus.jpg", "kitti/image_2/000010.png"] {
+        let frame = read_image(&data(path)).unwrap();
+        let result = pipeline.process(&frame, 0, path).unwrap();
+        let placed = darf_core::annotate::place_labels(&result, 3.0);
+        for (i, a) in placed.iter().enumerate() {
+            for b in &placed[i + 1..] {
+                assert!(a.rect.intersection(&b.rect) <= 0.0, "{path}: {a:?} covers {b:?}");
+            }
+        }
+        assert_eq!(placed.len(), result.detections.len(), "{path}: a label was left out");
+        labelled += placed.len();
+    }
+    assert!(labelled >= 20, "only {labelled} labels on crowded frames");
+}

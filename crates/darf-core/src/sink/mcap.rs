@@ -132,19 +132,26 @@ impl FrameSink for McapSink {
         self.publish(0, ns, &compressed(&ts, &jpeg))?;
 
         let mut points: Vec<Value> = result.roi.boxes.iter().map(|b| loop_of(b, &ts, annotate::ROI_RGB, 1.0)).collect();
-        let mut texts = Vec::new();
         for det in &result.detections {
             let (rgb, thickness) = annotate::style(det, self.ttc_warning_s);
             points.push(loop_of(&det.bbox, &ts, rgb, thickness as f32));
-            texts.push(json!({
-                "timestamp": ts,
-                "position": {"x": det.bbox.x1, "y": (det.bbox.y1 - 4.0).max(12.0)},
-                "text": annotate::label(det),
-                "font_size": 14.0,
-                "text_color": colour([255, 255, 255], 1.0),
-                "background_color": colour(rgb, 0.8),
-            }));
         }
+        // The labels where the annotated video has them, so that none covers another. A text
+        // annotation's position is its bottom-left corner.
+        let texts: Vec<Value> = annotate::place_labels(result, self.ttc_warning_s)
+            .into_iter()
+            .map(|placed| {
+                let (rgb, _) = annotate::style(&result.detections[placed.detection], self.ttc_warning_s);
+                json!({
+                    "timestamp": ts,
+                    "position": {"x": placed.rect.x1 + 2.0, "y": placed.rect.y2 - 3.0},
+                    "text": placed.text,
+                    "font_size": 14.0,
+                    "text_color": colour([255, 255, 255], 1.0),
+                    "background_color": colour(rgb, 0.8),
+                })
+            })
+            .collect();
         self.publish(1, ns, &json!({"circles": [], "points": points, "texts": texts}))?;
 
         // Depth is published when it was computed, on the frame it belongs to.
