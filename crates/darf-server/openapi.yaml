@@ -42,8 +42,33 @@ components:
           type: string
           description: Stable code (`bad_message` and `bad_timestamp` only on a stream; `bad_timestamp` is a frame whose `timestamp_ms` does not come after the previous frame's).
           enum: [bad_request, bad_image, image_too_large, payload_too_large, unsupported_media_type, unauthorized,
-                 timeout, busy, shutting_down, not_ready, not_found, method_not_allowed, not_websocket, internal, bad_message, bad_timestamp]
+                 timeout, busy, shutting_down, not_ready, not_found, method_not_allowed, not_websocket, internal, bad_message, bad_timestamp, conflict]
         detail: { type: string, description: What was wrong, in words. }
+    CameraSpec:
+      type: object
+      required: [id, uri]
+      additionalProperties: false
+      properties:
+        id: { type: string, pattern: "^[A-Za-z0-9_-]{1,64}$" }
+        uri: { type: string, description: "A video file's path on the server, or an rtsp://, http:// or https:// URL." }
+        loop: { type: boolean, default: false, description: A file starts over when it ends. }
+    CameraStatus:
+      type: object
+      required: [id, uri, loop, state, frames, errors, dropped, fps, reconnects]
+      properties:
+        id: { type: string }
+        uri: { type: string }
+        loop: { type: boolean }
+        state:
+          enum: [starting, running, reconnecting, finished, failed]
+          description: "reconnecting: the source broke off or cannot be opened now and is retried with backoff (0.5 s doubling to 10 s); finished: a file, not looped, played to its end; failed: not a video FFmpeg can read, not retried."
+        last_error: { type: string }
+        frames: { type: integer, description: Frames with a result. }
+        errors: { type: integer, description: Frames that could not be decoded or processed. }
+        dropped: { type: integer, description: Frames a newer one replaced while they waited for a worker (the camera never builds a backlog). }
+        fps: { type: number, description: Results per second over the last 3 s. }
+        reconnects: { type: integer }
+        timings_ms: { type: object, description: The latest result's stage timings. }
     FrameResult:
       description: One frame's result; the full schema is `schema/frame.schema.json` ($defs/result) in the repository.
       type: object
@@ -232,6 +257,43 @@ paths:
                       header_timeout: { type: number }
                       stream_idle_timeout: { type: number }
         "401": { description: Token missing or wrong., content: { application/json: { schema: { $ref: "#/components/schemas/Error" } } } }
+  /v1/cameras:
+    post:
+      summary: Registers a camera the server pulls and starts reading it.
+      description: The server decodes the source on its own thread, a file at its frame rate, and feeds the same workers as the streams, with a schedule and tracker per camera.
+      security: [{ bearer: [] }, {}]
+      requestBody: { required: true, content: { application/json: { schema: { $ref: "#/components/schemas/CameraSpec" } } } }
+      responses:
+        "201": { description: Registered; its first status., content: { application/json: { schema: { $ref: "#/components/schemas/CameraStatus" } } } }
+        "400": { description: A bad id, uri scheme or body., content: { application/json: { schema: { $ref: "#/components/schemas/Error" } } } }
+        "409": { description: The id is taken (`conflict`)., content: { application/json: { schema: { $ref: "#/components/schemas/Error" } } } }
+    get:
+      summary: Every camera's status.
+      security: [{ bearer: [] }, {}]
+      responses:
+        "200": { description: The cameras., content: { application/json: { schema: { type: array, items: { $ref: "#/components/schemas/CameraStatus" } } } } }
+  /v1/cameras/{id}:
+    parameters: [{ name: id, in: path, required: true, schema: { type: string } }]
+    get:
+      summary: One camera's status.
+      security: [{ bearer: [] }, {}]
+      responses:
+        "200": { description: Its status., content: { application/json: { schema: { $ref: "#/components/schemas/CameraStatus" } } } }
+        "404": { description: No such camera., content: { application/json: { schema: { $ref: "#/components/schemas/Error" } } } }
+    delete:
+      summary: Stops the camera and frees what it held.
+      security: [{ bearer: [] }, {}]
+      responses:
+        "204": { description: Removed. }
+        "404": { description: No such camera., content: { application/json: { schema: { $ref: "#/components/schemas/Error" } } } }
+  /v1/cameras/{id}/results:
+    parameters: [{ name: id, in: path, required: true, schema: { type: string } }]
+    get:
+      summary: "The camera's results as they come (WebSocket): one text message per frame, `{\"type\": \"result\", \"camera_id\", \"result\": FrameResult}` or `{\"type\": \"error\", \"camera_id\", \"error\", \"detail\"}`; a subscriber that falls 16 results behind gets `{\"type\": \"missed\", \"results\": n}` instead of holding the camera up."
+      security: [{ bearer: [] }, {}]
+      responses:
+        "101": { description: Switching to WebSocket. }
+        "404": { description: No such camera., content: { application/json: { schema: { $ref: "#/components/schemas/Error" } } } }
   /healthz:
     get:
       summary: The process is alive.

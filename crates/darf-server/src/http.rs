@@ -20,7 +20,8 @@ use tokio::sync::oneshot;
 
 use crate::error::ApiError;
 use crate::metrics::Queued;
-use crate::workers::{Job, SubmitError, HTTP_SOURCE};
+use crate::cameras;
+use crate::workers::{Job, JobFrame, SubmitError, HTTP_SOURCE};
 use crate::{stream, App};
 
 /// Every route; `/v1` ones sit behind the token check when a token is set.
@@ -29,6 +30,9 @@ pub fn router(app: Arc<App>) -> Router {
         .route("/v1/detect", post(detect))
         .route("/v1/stream", get(stream::upgrade))
         .route("/v1/config", get(config))
+        .route("/v1/cameras", post(cameras::create).get(cameras::list))
+        .route("/v1/cameras/{id}", get(cameras::show).delete(cameras::delete))
+        .route("/v1/cameras/{id}/results", get(cameras::results))
         .route_layer(middleware::from_fn_with_state(Arc::clone(&app), require_token));
     Router::new()
         .route("/healthz", get(healthz))
@@ -114,7 +118,7 @@ async fn detect(
     let index = app.http_frames.fetch_add(1, Ordering::Relaxed);
     let (reply, result) = oneshot::channel();
     let job = Job {
-        bytes,
+        frame: JobFrame::Encoded(bytes),
         index,
         source_name: "http".into(),
         options,

@@ -8,6 +8,7 @@
 //! moves bytes. Frames reach the workers through a round-robin [`workers::Scheduler`], so one
 //! busy stream cannot starve the others or the HTTP endpoint.
 
+pub mod cameras;
 pub mod error;
 pub mod http;
 pub mod listen;
@@ -90,6 +91,10 @@ pub struct App {
     pub shutting_down: AtomicBool,
     /// Index given to the next HTTP frame.
     pub http_frames: AtomicU64,
+    /// The cameras the server pulls.
+    pub cameras: cameras::Cameras,
+    /// The async runtime, for the cameras' threads to hand results to.
+    pub runtime: tokio::runtime::Handle,
 }
 
 /// A started server: models loaded, workers waiting for frames.
@@ -124,6 +129,9 @@ impl Server {
             streams: TaskTracker::new(),
             shutting_down: AtomicBool::new(false),
             http_frames: AtomicU64::new(0),
+            cameras: cameras::Cameras::default(),
+            runtime: tokio::runtime::Handle::try_current()
+                .map_err(|e| ServerError::Io { context: "the server starts inside a Tokio runtime".into(), source: std::io::Error::other(e) })?,
         });
         Ok(Server { app, workers })
     }
@@ -151,6 +159,9 @@ impl Server {
         connections.wait().await;
         app.streams.close();
         app.streams.wait().await;
+        // Cameras stop reading; what they queued is still answered.
+        let cameras_app = Arc::clone(&app);
+        let _ = tokio::task::spawn_blocking(move || cameras_app.cameras.stop_all()).await;
         app.scheduler.close();
         // Joining blocks: keep it off the runtime's threads.
         let _ = tokio::task::spawn_blocking(move || workers.join()).await;

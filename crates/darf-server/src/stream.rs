@@ -34,7 +34,7 @@ use crate::error::{ApiError, FrameError};
 use crate::http::{parse_query, FrameQuery};
 use crate::listen::ConnectionSlot;
 use crate::metrics::Queued;
-use crate::workers::{Job, SourceHandle, StreamSchedule, SubmitError};
+use crate::workers::{Job, JobFrame, SourceHandle, StreamSchedule, SubmitError};
 use crate::App;
 
 /// What a stream does when the client sends faster than the workers.
@@ -358,7 +358,7 @@ fn submit(
     // The stream's clock: the client's timestamps, else the arrival times.
     let t = timestamp_ms.as_ref().and_then(Number::as_f64).map_or(received_s, |ms| ms / 1e3);
     let job = Job {
-        bytes,
+        frame: JobFrame::Encoded(bytes),
         index: seq,
         source_name: name.to_owned(),
         options,

@@ -29,9 +29,17 @@ pub type SourceId = u64;
 /// All HTTP requests share one source: together they get the share of one stream.
 pub const HTTP_SOURCE: SourceId = 0;
 
+/// A frame as it reaches a worker.
+pub enum JobFrame {
+    /// JPEG or PNG bytes from a client, decoded by the worker within its limits.
+    Encoded(Bytes),
+    /// A picture the server decoded itself (a camera it pulls).
+    Decoded(Arc<RgbImage>),
+}
+
 /// One frame to process, with the channel its result goes back on.
 pub struct Job {
-    pub bytes: Bytes,
+    pub frame: JobFrame,
     pub index: u64,
     pub source_name: String,
     pub options: FrameOptions,
@@ -103,6 +111,24 @@ impl Scheduler {
         drop(q);
         self.ready.notify_one();
         Ok(())
+    }
+
+    /// Queues a frame for a real-time `source` that may have `capacity` waiting: where it is
+    /// full, the oldest waiting frame makes room and is returned (its requester sees it dropped).
+    pub fn submit_replacing(&self, source: SourceId, job: Job, capacity: usize) -> Result<Option<Job>, (SubmitError, Job)> {
+        let mut q = self.lock();
+        if q.closed {
+            return Err((SubmitError::Closed, job));
+        }
+        let queue = q.waiting.entry(source).or_default();
+        let dropped = if queue.len() >= capacity.max(1) { queue.pop_front() } else { None };
+        queue.push_back(job);
+        if queue.len() == 1 && dropped.is_none() {
+            q.turns.push_back(source);
+        }
+        drop(q);
+        self.ready.notify_one();
+        Ok(dropped)
     }
 
     /// The next frame in round-robin order, skipping those whose requester has gone; `None`
@@ -282,12 +308,12 @@ impl Workers {
 
 fn work(mut pipeline: Pipeline, scheduler: &Scheduler, metrics: &Metrics, limits: FrameLimits) {
     while let Some(job) = scheduler.next() {
-        let Job { bytes, index, source_name, options, reply, queued, enqueued_at, schedule } = job;
+        let Job { frame, index, source_name, options, reply, queued, enqueued_at, schedule } = job;
         drop(queued);
         metrics.observe_stage("queue", enqueued_at.elapsed().as_secs_f64());
         // A panic inside the pipeline must cost one frame, not the worker.
         let outcome = std::panic::catch_unwind(AssertUnwindSafe(|| {
-            process(&mut pipeline, &bytes, index, &source_name, &options, schedule.as_ref(), limits, metrics)
+            process(&mut pipeline, &frame, index, &source_name, &options, schedule.as_ref(), limits, metrics)
         }))
         .unwrap_or_else(|_| Err(FrameError::Internal(format!("the pipeline panicked on {source_name}"))));
         let _ = reply.send(outcome);
@@ -296,7 +322,7 @@ fn work(mut pipeline: Pipeline, scheduler: &Scheduler, metrics: &Metrics, limits
 
 fn process(
     pipeline: &mut Pipeline,
-    bytes: &[u8],
+    frame: &JobFrame,
     index: u64,
     source_name: &str,
     options: &FrameOptions,
@@ -305,7 +331,14 @@ fn process(
     metrics: &Metrics,
 ) -> Result<FrameResult, FrameError> {
     let start = Instant::now();
-    let frame = decode_frame(bytes, source_name, limits)?;
+    let decoded;
+    let frame = match frame {
+        JobFrame::Encoded(bytes) => {
+            decoded = decode_frame(bytes, source_name, limits)?;
+            &decoded
+        }
+        JobFrame::Decoded(image) => image.as_ref(),
+    };
     metrics.observe_stage("decode", start.elapsed().as_secs_f64());
     let output = match schedule {
         Some((schedule, t)) => {
@@ -337,7 +370,7 @@ mod tests {
     fn job(index: u64, gauge: &prometheus::IntGauge) -> (Job, oneshot::Receiver<Result<FrameResult, FrameError>>) {
         let (reply, rx) = oneshot::channel();
         let job = Job {
-            bytes: Bytes::new(),
+            frame: JobFrame::Encoded(Bytes::new()),
             index,
             source_name: String::new(),
             options: FrameOptions::default(),

@@ -1,0 +1,425 @@
+//! Cameras the server pulls itself: `POST /v1/cameras` registers a video file, `rtsp://` or
+//! `http(s)://` source, which its own thread decodes with darf-core's FFmpeg reader and hands
+//! to the same workers as the streams, with its own schedule and tracker. A file plays at its
+//! frame rate (looped on request); a source that breaks or cannot be opened is retried with
+//! backoff, and its state says why. Frames never pile up: while one waits for a worker, a newer
+//! one takes its place (the older is counted as dropped). Each result goes to the camera's
+//! subscribers, `GET /v1/cameras/{id}/results` (WebSocket, one JSON message per frame).
+
+use std::collections::BTreeMap;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+use axum::extract::ws::{Message, WebSocketUpgrade};
+use axum::extract::{Path, State};
+use axum::http::StatusCode;
+use axum::response::{IntoResponse, Response};
+use axum::Json;
+use darf_core::output::Timings;
+use darf_core::video::{VideoItem, VideoOptions, VideoReader};
+use serde::{Deserialize, Serialize};
+use tokio::sync::{broadcast, mpsc, oneshot};
+
+use crate::error::{ApiError, FrameError};
+use crate::metrics::Queued;
+use crate::workers::{Job, JobFrame};
+use crate::App;
+
+/// Retries of a source that cannot be read start at this and double up to [`MAX_BACKOFF`].
+const FIRST_BACKOFF: Duration = Duration::from_millis(500);
+const MAX_BACKOFF: Duration = Duration::from_secs(10);
+/// Results a slow subscriber may fall behind by before it misses some.
+const SUBSCRIBER_BACKLOG: usize = 16;
+
+/// A camera as registered.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CameraSpec {
+    /// Letters, digits, `-` and `_`, up to 64.
+    pub id: String,
+    /// A video file's path, or an `rtsp://`, `http://` or `https://` URL.
+    pub uri: String,
+    /// A file starts over when it ends (for demos and tests).
+    #[serde(default, rename = "loop")]
+    pub looped: bool,
+}
+
+impl CameraSpec {
+    fn check(&self) -> Result<(), String> {
+        let id_ok = !self.id.is_empty() && self.id.len() <= 64 && self.id.chars().all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_');
+        if !id_ok {
+            return Err(format!("camera id {:?} must be 1–64 letters, digits, - or _", self.id));
+        }
+        match self.uri.split_once("://") {
+            Some((scheme, _)) if !["rtsp", "http", "https"].contains(&scheme.to_ascii_lowercase().as_str()) => {
+                Err(format!("uri scheme {scheme:?} is not one darf-server pulls (rtsp, http, https or a file path)"))
+            }
+            _ if self.uri.trim().is_empty() => Err("uri is empty".into()),
+            _ => Ok(()),
+        }
+    }
+
+    fn is_file(&self) -> bool {
+        !self.uri.contains("://")
+    }
+}
+
+/// What a camera is doing.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum CameraState {
+    /// Opening the source for the first time.
+    Starting,
+    Running,
+    /// The source broke off or cannot be opened now; retried with backoff (see `last_error`).
+    Reconnecting,
+    /// A file that is not looped has played to its end.
+    Finished,
+    /// The source can never work (not a video FFmpeg can read); not retried.
+    Failed,
+}
+
+/// `GET /v1/cameras` entries.
+#[derive(Debug, Clone, Serialize)]
+pub struct CameraStatus {
+    #[serde(flatten)]
+    pub spec: CameraSpec,
+    pub state: CameraState,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub last_error: Option<String>,
+    /// Frames with a result.
+    pub frames: u64,
+    /// Frames that could not be processed (undecodable, or refused by the pipeline).
+    pub errors: u64,
+    /// Frames a newer one replaced while they waited for a worker.
+    pub dropped: u64,
+    /// Results per second over the last few seconds.
+    pub fps: f64,
+    pub reconnects: u64,
+    /// The latest result's stage timings.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub timings_ms: Option<Timings>,
+}
+
+struct Camera {
+    status: Mutex<CameraStatus>,
+    stop: Arc<AtomicBool>,
+    results: broadcast::Sender<Arc<str>>,
+    thread: Mutex<Option<JoinHandle<()>>>,
+}
+
+impl Camera {
+    fn update(&self, f: impl FnOnce(&mut CameraStatus)) {
+        let mut status = self.status.lock().unwrap_or_else(|p| p.into_inner());
+        f(&mut status);
+    }
+
+    fn status(&self) -> CameraStatus {
+        self.status.lock().unwrap_or_else(|p| p.into_inner()).clone()
+    }
+}
+
+/// The cameras of one server.
+#[derive(Default)]
+pub struct Cameras {
+    cameras: Mutex<BTreeMap<String, Arc<Camera>>>,
+}
+
+impl Cameras {
+    fn get(&self, id: &str) -> Option<Arc<Camera>> {
+        self.cameras.lock().unwrap_or_else(|p| p.into_inner()).get(id).cloned()
+    }
+
+    /// Starts pulling `spec`; an id already taken is refused.
+    pub fn add(&self, app: &Arc<App>, spec: CameraSpec) -> Result<CameraStatus, ApiError> {
+        spec.check().map_err(ApiError::bad_request)?;
+        let mut cameras = self.cameras.lock().unwrap_or_else(|p| p.into_inner());
+        if cameras.contains_key(&spec.id) {
+            return Err(ApiError::new(StatusCode::CONFLICT, "conflict", format!("camera {:?} is already registered", spec.id)));
+        }
+        let status = CameraStatus {
+            spec: spec.clone(),
+            state: CameraState::Starting,
+            last_error: None,
+            frames: 0,
+            errors: 0,
+            dropped: 0,
+            fps: 0.0,
+            reconnects: 0,
+            timings_ms: None,
+        };
+        let camera = Arc::new(Camera {
+            status: Mutex::new(status.clone()),
+            stop: Arc::new(AtomicBool::new(false)),
+            results: broadcast::channel(SUBSCRIBER_BACKLOG).0,
+            thread: Mutex::new(None),
+        });
+        let (thread_app, thread_camera) = (Arc::clone(app), Arc::clone(&camera));
+        let handle = std::thread::Builder::new()
+            .name(format!("camera-{}", spec.id))
+            .spawn(move || pull(thread_app, thread_camera, spec))
+            .map_err(|e| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, "internal", format!("cannot start the camera's thread: {e}")))?;
+        *camera.thread.lock().unwrap_or_else(|p| p.into_inner()) = Some(handle);
+        cameras.insert(status.spec.id.clone(), camera);
+        Ok(status)
+    }
+
+    /// Stops a camera and frees what it held; `false` if there was none.
+    pub fn remove(&self, id: &str) -> bool {
+        let camera = self.cameras.lock().unwrap_or_else(|p| p.into_inner()).remove(id);
+        let Some(camera) = camera else { return false };
+        camera.stop.store(true, Ordering::SeqCst);
+        if let Some(handle) = camera.thread.lock().unwrap_or_else(|p| p.into_inner()).take() {
+            let _ = handle.join();
+        }
+        true
+    }
+
+    pub fn list(&self) -> Vec<CameraStatus> {
+        self.cameras.lock().unwrap_or_else(|p| p.into_inner()).values().map(|c| c.status()).collect()
+    }
+
+    /// Stops every camera (at shutdown).
+    pub fn stop_all(&self) {
+        let ids: Vec<String> = self.cameras.lock().unwrap_or_else(|p| p.into_inner()).keys().cloned().collect();
+        for id in ids {
+            self.remove(&id);
+        }
+    }
+}
+
+/// The camera's thread: open, read, hand frames over, reopen, until stopped.
+fn pull(app: Arc<App>, camera: Arc<Camera>, spec: CameraSpec) {
+    let source = app.scheduler.register();
+    let schedule = Arc::new(Mutex::new(darf_core::schedule::Scheduler::new(&app.config.schedule, &app.config.tracker)));
+    let name = format!("camera-{}", spec.id);
+    // Results come back in order on a task of the runtime, which publishes them at once.
+    let (replies, mut in_order) = mpsc::unbounded_channel::<oneshot::Receiver<Result<darf_core::FrameResult, FrameError>>>();
+    let publisher = {
+        let camera = Arc::clone(&camera);
+        let id = spec.id.clone();
+        app.runtime.spawn(async move {
+            let mut recent: std::collections::VecDeque<Instant> = std::collections::VecDeque::new();
+            while let Some(reply) = in_order.recv().await {
+                let message = match reply.await {
+                    Ok(Ok(result)) => {
+                        let now = Instant::now();
+                        recent.push_back(now);
+                        while recent.front().is_some_and(|t| now.duration_since(*t) > Duration::from_secs(3)) {
+                            recent.pop_front();
+                        }
+                        let span = recent.front().map_or(0.0, |t| now.duration_since(*t).as_secs_f64());
+                        let fps = if recent.len() > 1 && span > 0.0 { (recent.len() - 1) as f64 / span } else { 0.0 };
+                        let timings = result.timings_ms;
+                        camera.update(|s| {
+                            s.frames += 1;
+                            s.fps = fps;
+                            s.timings_ms = Some(timings);
+                        });
+                        serde_json::json!({ "type": "result", "camera_id": id, "result": result })
+                    }
+                    Ok(Err(e)) => {
+                        camera.update(|s| s.errors += 1);
+                        let body = e.body();
+                        serde_json::json!({ "type": "error", "camera_id": id, "error": body.error, "detail": body.detail })
+                    }
+                    // Replaced by a newer frame while it waited: counted when it was dropped.
+                    Err(_) => continue,
+                };
+                let _ = camera.results.send(Arc::from(message.to_string()));
+            }
+        })
+    };
+    let epoch = Instant::now();
+    let mut index = 0u64;
+    let mut backoff = FIRST_BACKOFF;
+    let stopped = || camera.stop.load(Ordering::SeqCst);
+    while !stopped() {
+        let options = VideoOptions { timeout: app.settings.io_timeout, stop: Arc::clone(&camera.stop) };
+        let reader = match VideoReader::open(&spec.uri, options) {
+            Ok(reader) => reader,
+            Err(e) => {
+                let detail = e.to_string();
+                // Bytes FFmpeg cannot read will not become readable: give up on them.
+                let permanent = detail.contains("not a video") || detail.contains("no video stream") || detail.contains("no decoder");
+                camera.update(|s| {
+                    s.state = if permanent { CameraState::Failed } else { CameraState::Reconnecting };
+                    s.last_error = Some(detail);
+                });
+                if permanent {
+                    break;
+                }
+                sleep_unless_stopped(&camera.stop, backoff);
+                backoff = (backoff * 2).min(MAX_BACKOFF);
+                camera.update(|s| s.reconnects += 1);
+                continue;
+            }
+        };
+        camera.update(|s| s.state = CameraState::Running);
+        backoff = FIRST_BACKOFF;
+        let opened = Instant::now();
+        let mut broke_off = None;
+        for item in reader {
+            if stopped() {
+                break;
+            }
+            let frame = match item {
+                Ok(VideoItem::Frame(frame)) => frame,
+                Ok(VideoItem::Failed { error, .. }) => {
+                    camera.update(|s| s.errors += 1);
+                    tracing::debug!(camera = %spec.id, "frame skipped: {error}");
+                    continue;
+                }
+                Err(e) => {
+                    broke_off = Some(e.to_string());
+                    break;
+                }
+            };
+            // A file plays at its own pace, as a camera would send it.
+            if spec.is_file() {
+                let due = opened + Duration::from_secs_f64(frame.timestamp_ms.max(0.0) / 1e3);
+                sleep_unless_stopped(&camera.stop, due.saturating_duration_since(Instant::now()));
+            }
+            let (reply, result) = oneshot::channel();
+            let job = Job {
+                frame: JobFrame::Decoded(Arc::new(frame.image)),
+                index,
+                source_name: name.clone(),
+                options: Default::default(),
+                reply,
+                // The camera's clock runs on across reconnects and loops.
+                schedule: Some((Arc::clone(&schedule), epoch.elapsed().as_secs_f64())),
+                queued: Queued::new(&app.metrics.queue_depth),
+                enqueued_at: Instant::now(),
+            };
+            index += 1;
+            match app.scheduler.submit_replacing(source.id, job, 1) {
+                Ok(Some(_older)) => {
+                    camera.update(|s| s.dropped += 1);
+                    app.metrics.frames_dropped.inc();
+                }
+                Ok(None) => {}
+                Err(_) => {
+                    camera.stop.store(true, Ordering::SeqCst);
+                    break;
+                }
+            }
+            let _ = replies.send(result);
+        }
+        if stopped() {
+            break;
+        }
+        match broke_off {
+            Some(e) => {
+                camera.update(|s| {
+                    s.state = CameraState::Reconnecting;
+                    s.last_error = Some(e);
+                    s.reconnects += 1;
+                });
+                sleep_unless_stopped(&camera.stop, backoff);
+                backoff = (backoff * 2).min(MAX_BACKOFF);
+            }
+            None if spec.is_file() && spec.looped => {}
+            None if spec.is_file() => {
+                camera.update(|s| s.state = CameraState::Finished);
+                break;
+            }
+            // A stream that ended is reopened.
+            None => {
+                camera.update(|s| {
+                    s.state = CameraState::Reconnecting;
+                    s.last_error = Some("the stream ended".into());
+                    s.reconnects += 1;
+                });
+                sleep_unless_stopped(&camera.stop, backoff);
+            }
+        }
+    }
+    drop(replies);
+    drop(source);
+    // The publisher ends once the last result is out.
+    let _ = app.runtime.block_on(publisher);
+}
+
+fn sleep_unless_stopped(stop: &AtomicBool, total: Duration) {
+    let end = Instant::now() + total;
+    while !stop.load(Ordering::SeqCst) {
+        let left = end.saturating_duration_since(Instant::now());
+        if left.is_zero() {
+            break;
+        }
+        std::thread::sleep(left.min(Duration::from_millis(50)));
+    }
+}
+
+pub async fn create(State(app): State<Arc<App>>, body: Result<Json<CameraSpec>, axum::extract::rejection::JsonRejection>) -> Response {
+    let spec = match body {
+        Ok(Json(spec)) => spec,
+        Err(e) => return ApiError::bad_request(format!("expected {{\"id\", \"uri\", \"loop\"}}: {}", e.body_text())).into_response(),
+    };
+    if app.shutdown.is_cancelled() {
+        return ApiError::new(StatusCode::SERVICE_UNAVAILABLE, "shutting_down", "the server is shutting down").into_response();
+    }
+    match app.cameras.add(&app, spec) {
+        Ok(status) => (StatusCode::CREATED, Json(status)).into_response(),
+        Err(e) => e.into_response(),
+    }
+}
+
+pub async fn list(State(app): State<Arc<App>>) -> Json<Vec<CameraStatus>> {
+    Json(app.cameras.list())
+}
+
+pub async fn show(State(app): State<Arc<App>>, Path(id): Path<String>) -> Response {
+    match app.cameras.get(&id) {
+        Some(camera) => Json(camera.status()).into_response(),
+        None => no_camera(&id).into_response(),
+    }
+}
+
+pub async fn delete(State(app): State<Arc<App>>, Path(id): Path<String>) -> Response {
+    let removed = tokio::task::spawn_blocking(move || app.cameras.remove(&id).then_some(()).ok_or(id)).await;
+    match removed {
+        Ok(Ok(())) => StatusCode::NO_CONTENT.into_response(),
+        Ok(Err(id)) => no_camera(&id).into_response(),
+        Err(e) => ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, "internal", format!("removing the camera failed: {e}")).into_response(),
+    }
+}
+
+/// `GET /v1/cameras/{id}/results`: the camera's results as they come, one JSON text message
+/// each; a subscriber too slow for the camera misses results rather than holding it up.
+pub async fn results(State(app): State<Arc<App>>, Path(id): Path<String>, ws: Result<WebSocketUpgrade, axum::extract::ws::rejection::WebSocketUpgradeRejection>) -> Response {
+    let Some(camera) = app.cameras.get(&id) else { return no_camera(&id).into_response() };
+    let ws = match ws {
+        Ok(ws) => ws,
+        Err(e) => return ApiError::new(e.status(), "not_websocket", format!("results need a WebSocket upgrade: {}", e.body_text())).into_response(),
+    };
+    let mut results = camera.results.subscribe();
+    let (io_timeout, shutdown, tracker) = (app.settings.io_timeout, app.shutdown.clone(), app.streams.clone());
+    ws.on_upgrade(move |mut socket| {
+        tracker.track_future(async move {
+            loop {
+                let message = tokio::select! {
+                    _ = shutdown.cancelled() => break,
+                    m = results.recv() => m,
+                };
+                let text = match message {
+                    Ok(text) => text.to_string(),
+                    Err(broadcast::error::RecvError::Lagged(n)) => serde_json::json!({ "type": "missed", "results": n }).to_string(),
+                    Err(broadcast::error::RecvError::Closed) => break,
+                };
+                match tokio::time::timeout(io_timeout, socket.send(Message::Text(text.into()))).await {
+                    Ok(Ok(())) => {}
+                    _ => return,
+                }
+            }
+            let _ = socket.send(Message::Close(None)).await;
+        })
+    })
+}
+
+fn no_camera(id: &str) -> ApiError {
+    ApiError::new(StatusCode::NOT_FOUND, "not_found", format!("no camera {id:?}"))
+}

@@ -1,0 +1,112 @@
+//! Cameras the server pulls: a looped file camera runs and reports itself, survives its file
+//! disappearing and coming back, streams its results to subscribers, and is removed cleanly.
+
+mod common;
+
+use std::time::{Duration, Instant};
+
+use common::{connect, schema, shared, Server};
+use futures_util::StreamExt;
+use serde_json::{json, Value};
+use tokio_tungstenite::tungstenite::Message;
+
+async fn camera(server: &Server, id: &str) -> (u16, Value) {
+    let r = reqwest::get(server.url(&format!("/v1/cameras/{id}"))).await.expect("GET camera");
+    (r.status().as_u16(), r.json().await.unwrap_or_default())
+}
+
+/// Polls the camera until `ok` holds of its status, or panics after `within`.
+async fn wait_for(server: &Server, id: &str, within: Duration, what: &str, ok: impl Fn(&Value) -> bool) -> Value {
+    let deadline = Instant::now() + within;
+    loop {
+        let (_, status) = camera(server, id).await;
+        if ok(&status) {
+            return status;
+        }
+        assert!(Instant::now() < deadline, "camera {id} never {what}: {status}");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_looped_file_camera_runs_survives_its_file_going_and_is_removed() {
+    let server = Server::start(&[]);
+    let dir = tempfile::tempdir().unwrap();
+    let clip = dir.path().join("clip.mp4");
+    std::fs::copy(shared().join("data/video/test_video.mp4"), &clip).unwrap();
+    let client = reqwest::Client::new();
+    let post = |body: Value| client.post(server.url("/v1/cameras")).json(&body).send();
+
+    let r = post(json!({"id": "demo", "uri": clip.to_str().unwrap(), "loop": true})).await.unwrap();
+    assert_eq!(r.status(), 201);
+    let r = post(json!({"id": "demo", "uri": clip.to_str().unwrap()})).await.unwrap();
+    assert_eq!(r.status(), 409, "the same id twice");
+
+    // Its results reach a subscriber, in order, each a frame result of the camera.
+    let mut ws = connect(&server.ws_url("/v1/cameras/demo/results"), None).await.expect("subscribe");
+    let validator = schema();
+    let mut frames = Vec::new();
+    while frames.len() < 10 {
+        let Message::Text(text) = tokio::time::timeout(Duration::from_secs(60), ws.next()).await.expect("a result").unwrap().unwrap() else { continue };
+        let v: Value = serde_json::from_str(&text).unwrap();
+        assert_eq!(v["camera_id"], "demo", "{v}");
+        if v["type"] == "result" {
+            assert!(validator.is_valid(&v["result"]), "{v}");
+            frames.push(v["result"]["frame"].as_u64().unwrap());
+        }
+    }
+    assert!(frames.windows(2).all(|w| w[0] < w[1]), "{frames:?}");
+    // The clip is 38 frames at 25 fps: looped, the camera runs past its end at about its rate.
+    let status = wait_for(&server, "demo", Duration::from_secs(60), "looped", |s| s["frames"].as_u64() > Some(45)).await;
+    assert_eq!(status["state"], "running", "{status}");
+    assert!(status["fps"].as_f64().unwrap() > 5.0, "{status}");
+    assert!(status["timings_ms"]["total"].as_f64().is_some(), "{status}");
+
+    // The file goes: at the end of the loop the camera says so, and keeps trying.
+    std::fs::remove_file(&clip).unwrap();
+    let status = wait_for(&server, "demo", Duration::from_secs(20), "noticed its file gone", |s| s["state"] == "reconnecting").await;
+    assert!(status["last_error"].as_str().is_some_and(|e| e.contains("file not found")), "{status}");
+    // It comes back: so does the camera.
+    let before = status["frames"].as_u64().unwrap();
+    std::fs::copy(shared().join("data/video/test_video.mp4"), &clip).unwrap();
+    let status = wait_for(&server, "demo", Duration::from_secs(30), "resumed", |s| s["state"] == "running" && s["frames"].as_u64() > Some(before + 5)).await;
+    assert!(status["reconnects"].as_u64() >= Some(1), "{status}");
+
+    // Removed: gone from the list, its subscriber closed, the server still serving.
+    let r = client.delete(server.url("/v1/cameras/demo")).send().await.unwrap();
+    assert_eq!(r.status(), 204);
+    assert_eq!(camera(&server, "demo").await.0, 404);
+    let list: Value = reqwest::get(server.url("/v1/cameras")).await.unwrap().json().await.unwrap();
+    assert_eq!(list, json!([]));
+    assert_eq!(client.delete(server.url("/v1/cameras/demo")).send().await.unwrap().status(), 404);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn sources_that_cannot_work_are_reported_not_fatal() {
+    let server = Server::start(&[]);
+    let client = reqwest::Client::new();
+    let post = |body: Value| client.post(server.url("/v1/cameras")).json(&body).send();
+    // Refused at once: a scheme the server does not pull, a bad id, a malformed body.
+    for (body, detail) in [
+        (json!({"id": "a", "uri": "ftp://example/cam"}), "ftp"),
+        (json!({"id": "no spaces", "uri": "x.mp4"}), "camera id"),
+        (json!({"id": "a"}), "uri"),
+    ] {
+        let r = post(body.clone()).await.unwrap();
+        assert_eq!(r.status(), 400, "{body}");
+        let v: Value = r.json().await.unwrap();
+        assert!(v["detail"].as_str().is_some_and(|d| d.contains(detail)), "{body}: {v}");
+    }
+    // Accepted, then given up on: bytes that are no video.
+    let dir = tempfile::tempdir().unwrap();
+    let junk = dir.path().join("junk.mp4");
+    std::fs::write(&junk, "not a video\n".repeat(100)).unwrap();
+    assert_eq!(post(json!({"id": "junk", "uri": junk.to_str().unwrap()})).await.unwrap().status(), 201);
+    let status = wait_for(&server, "junk", Duration::from_secs(20), "failed", |s| s["state"] == "failed").await;
+    assert!(status["last_error"].as_str().is_some_and(|e| e.contains("not a video")), "{status}");
+    // A stream that cannot be reached is retried.
+    assert_eq!(post(json!({"id": "cam", "uri": "rtsp://127.0.0.1:9/none"})).await.unwrap().status(), 201);
+    wait_for(&server, "cam", Duration::from_secs(30), "retried", |s| s["state"] == "reconnecting" && s["last_error"].is_string()).await;
+    let health = reqwest::get(server.url("/healthz")).await.unwrap();
+    assert_eq!(health.status(), 200);
+}
