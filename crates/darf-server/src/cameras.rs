@@ -1,7 +1,7 @@
 //! Cameras the server pulls itself: `POST /v1/cameras` registers a video file, `rtsp://` or
 //! `http(s)://` source, which its own thread decodes with darf-core's FFmpeg reader and hands
-//! to the same workers as the streams, with its own schedule and tracker. A file plays at its
-//! frame rate (looped on request); a source that breaks or cannot be opened is retried with
+//! to the same workers as the streams, with its own schedule and tracker. A source plays at its
+//! timestamps' pace (a file looped on request); a source that breaks or cannot be opened is retried with
 //! backoff, and its state says why. Frames never pile up: while one waits for a worker, a newer
 //! one takes its place (the older is counted as dropped). Each result goes to the camera's
 //! subscribers, `GET /v1/cameras/{id}/results` (WebSocket, one JSON message per frame).
@@ -64,6 +64,28 @@ impl CameraSpec {
     fn is_file(&self) -> bool {
         !self.uri.contains("://")
     }
+}
+
+/// The cameras of a `--cameras` file: `[[camera]]` tables.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct CameraFile {
+    #[serde(default)]
+    camera: Vec<CameraSpec>,
+}
+
+/// Reads a `--cameras` file; every entry is checked as `POST /v1/cameras` would.
+pub fn read_camera_file(path: &std::path::Path) -> Result<Vec<CameraSpec>, String> {
+    let text = std::fs::read_to_string(path).map_err(|e| format!("{}: cannot read: {e}", path.display()))?;
+    let file: CameraFile = toml::from_str(&text).map_err(|e| format!("{}: {e}", path.display()))?;
+    let mut seen = std::collections::BTreeSet::new();
+    for spec in &file.camera {
+        spec.check().map_err(|e| format!("{}: {e}", path.display()))?;
+        if !seen.insert(spec.id.clone()) {
+            return Err(format!("{}: camera {:?} is given twice", path.display(), spec.id));
+        }
+    }
+    Ok(file.camera)
 }
 
 /// What a camera is doing.
@@ -277,11 +299,10 @@ fn pull(app: Arc<App>, camera: Arc<Camera>, spec: CameraSpec) {
                     break;
                 }
             };
-            // A file plays at its own pace, as a camera would send it.
-            if spec.is_file() {
-                let due = opened + Duration::from_secs_f64(frame.timestamp_ms.max(0.0) / 1e3);
-                sleep_unless_stopped(&camera.stop, due.saturating_duration_since(Instant::now()));
-            }
+            // A source plays at its own pace, as a camera sends it: a file (or a recording over
+            // HTTP) is held back to its timestamps; a live stream's frames are due as they come.
+            let due = opened + Duration::from_secs_f64(frame.timestamp_ms.max(0.0) / 1e3);
+            sleep_unless_stopped(&camera.stop, due.saturating_duration_since(Instant::now()));
             let (reply, result) = oneshot::channel();
             let job = Job {
                 frame: JobFrame::Decoded(Arc::new(frame.image)),

@@ -30,6 +30,10 @@ fn run(args: ServerArgs) -> anyhow::Result<()> {
     listener.set_nonblocking(true).context("cannot make the listening socket non-blocking")?;
     let settings = args.settings().map_err(anyhow::Error::msg)?;
     let workers = settings.workers;
+    let cameras = match &args.cameras {
+        Some(path) => darf_server::cameras::read_camera_file(path).map_err(anyhow::Error::msg)?,
+        None => Vec::new(),
+    };
 
     let runtime = tokio::runtime::Builder::new_multi_thread().enable_all().build().context("cannot start the async runtime")?;
     runtime.block_on(async move {
@@ -41,6 +45,11 @@ fn run(args: ServerArgs) -> anyhow::Result<()> {
         let server = tokio::task::spawn_blocking(move || Server::start(config, settings)).await.context("loading the models")?;
         loading.stop().await;
         let server = server.context("cannot start the inference workers")?;
+        // A camera that cannot be opened is reported in its state, not fatal.
+        for spec in cameras {
+            let id = spec.id.clone();
+            server.app().cameras.add(server.app(), spec).map_err(|e| anyhow::anyhow!("camera {id:?}: {}", e.body.detail))?;
+        }
         tracing::info!(%addr, workers, "models loaded; serving");
         // One line on stdout so scripts (and the tests) learn the port when --listen used port 0.
         let mut stdout = std::io::stdout();

@@ -65,6 +65,11 @@ pub struct ServerArgs {
     /// Seconds a stream may go without a message from the client before it is closed.
     #[arg(long, value_name = "SECONDS", default_value_t = 60, value_parser = clap::value_parser!(u64).range(1..))]
     pub stream_idle_timeout: u64,
+
+    /// A TOML file of cameras to pull from the start: `[[camera]]` tables with `id`, `uri` and
+    /// optionally `loop` (as `POST /v1/cameras` takes them).
+    #[arg(long, value_name = "FILE")]
+    pub cameras: Option<std::path::PathBuf>,
 }
 
 impl ServerArgs {

@@ -110,3 +110,111 @@ async fn sources_that_cannot_work_are_reported_not_fatal() {
     let health = reqwest::get(server.url("/healthz")).await.unwrap();
     assert_eq!(health.status(), 200);
 }
+
+/// Serves one file over HTTP with byte ranges (as FFmpeg reads an MP4) on `port` until stopped.
+struct ClipServer {
+    stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
+    thread: Option<std::thread::JoinHandle<()>>,
+}
+
+impl ClipServer {
+    fn start(port: u16, bytes: std::sync::Arc<Vec<u8>>) -> ClipServer {
+        use std::io::{BufRead, Write};
+        let listener = std::net::TcpListener::bind(("127.0.0.1", port)).expect("the clip's port");
+        listener.set_nonblocking(true).unwrap();
+        let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let flag = std::sync::Arc::clone(&stop);
+        let thread = std::thread::spawn(move || {
+            while !flag.load(std::sync::atomic::Ordering::SeqCst) {
+                let Ok((stream, _)) = listener.accept() else {
+                    std::thread::sleep(Duration::from_millis(10));
+                    continue;
+                };
+                let bytes = std::sync::Arc::clone(&bytes);
+                std::thread::spawn(move || {
+                    stream.set_nonblocking(false).unwrap();
+                    let mut reader = std::io::BufReader::new(stream.try_clone().unwrap());
+                    let mut start = 0usize;
+                    loop {
+                        let mut line = String::new();
+                        if reader.read_line(&mut line).unwrap_or(0) == 0 || line == "\r\n" {
+                            break;
+                        }
+                        if let Some(range) = line.to_ascii_lowercase().strip_prefix("range: bytes=") {
+                            start = range.trim().split('-').next().and_then(|s| s.parse().ok()).unwrap_or(0);
+                        }
+                    }
+                    let start = start.min(bytes.len());
+                    let status = if start > 0 { "206 Partial Content" } else { "200 OK" };
+                    let head = format!(
+                        "HTTP/1.1 {status}\r\nContent-Type: video/mp4\r\nAccept-Ranges: bytes\r\nContent-Length: {}\r\nContent-Range: bytes {start}-{}/{}\r\nConnection: close\r\n\r\n",
+                        bytes.len() - start,
+                        bytes.len().saturating_sub(1),
+                        bytes.len()
+                    );
+                    let mut stream = stream;
+                    let _ = stream.write_all(head.as_bytes());
+                    let _ = stream.write_all(&bytes[start..]);
+                });
+            }
+        });
+        ClipServer { stop, thread: Some(thread) }
+    }
+
+    fn kill(mut self) {
+        self.stop.store(true, std::sync::atomic::Ordering::SeqCst);
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_http_source_is_reconnected_after_it_goes_down_and_comes_back() {
+    let server = Server::start(&[]);
+    let bytes = std::sync::Arc::new(std::fs::read(shared().join("data/video/test_video.mp4")).unwrap());
+    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let clip = ClipServer::start(port, std::sync::Arc::clone(&bytes));
+    let uri = format!("http://127.0.0.1:{port}/clip.mp4");
+    let r = reqwest::Client::new().post(server.url("/v1/cameras")).json(&json!({"id": "net", "uri": uri})).send().await.unwrap();
+    assert_eq!(r.status(), 201);
+    let status = wait_for(&server, "net", Duration::from_secs(60), "served frames", |s| s["frames"].as_u64() >= Some(5)).await;
+    eprintln!("up: {status}");
+    // The source goes down: the camera says so and keeps trying.
+    clip.kill();
+    let status = wait_for(&server, "net", Duration::from_secs(30), "noticed the source down", |s| {
+        s["state"] == "reconnecting" && s["last_error"].as_str().is_some_and(|e| !e.contains("ended"))
+    })
+    .await;
+    eprintln!("down: {status}");
+    // It comes back: the camera reads it again.
+    let before = status["frames"].as_u64().unwrap();
+    let clip = ClipServer::start(port, bytes);
+    let status = wait_for(&server, "net", Duration::from_secs(60), "reconnected", |s| s["frames"].as_u64() >= Some(before + 5)).await;
+    eprintln!("back: {status}");
+    assert!(status["reconnects"].as_u64() >= Some(2), "{status}");
+    clip.kill();
+}
+
+#[test]
+fn cameras_given_at_start_run_and_a_bad_file_stops_the_start() {
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("cameras.toml");
+    let clip = shared().join("data/video/test_video.mp4");
+    std::fs::write(&file, format!("[[camera]]\nid = \"demo\"\nuri = {:?}\nloop = true\n", clip.to_str().unwrap())).unwrap();
+    let server = Server::start(&["--cameras", file.to_str().unwrap()]);
+    let runtime = tokio::runtime::Runtime::new().unwrap();
+    let status = runtime.block_on(wait_for(&server, "demo", Duration::from_secs(30), "ran", |s| s["frames"].as_u64() >= Some(5)));
+    assert_eq!(status["loop"], true);
+
+    std::fs::write(&file, "[[camera]]\nid = \"a b\"\nuri = \"x.mp4\"\n").unwrap();
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_darf-server"))
+        .arg("--models")
+        .arg(shared().join("models"))
+        .args(["--listen", "127.0.0.1:0", "--cameras", file.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("cameras.toml") && err.contains("camera id"), "{err}");
+}
