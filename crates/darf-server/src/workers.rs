@@ -344,9 +344,9 @@ fn process(
         Some((schedule, t)) => {
             // A panic mid-frame leaves a schedule that is still consistent enough to go on with.
             let mut schedule = schedule.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
-            pipeline.process_scheduled(&frame, index, *t, source_name, options, &mut schedule)
+            pipeline.process_scheduled(frame, index, *t, source_name, options, &mut schedule)
         }
-        None => pipeline.process_with(&frame, index, source_name, options),
+        None => pipeline.process_with(frame, index, source_name, options),
     };
     let output = output.map_err(|e| match e {
         darf_core::Error::Image { .. } => FrameError::BadImage(e.to_string()),
