@@ -29,6 +29,7 @@
 //! ```
 
 use std::sync::mpsc::{self, Receiver, RecvTimeoutError, SyncSender};
+use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
@@ -82,7 +83,17 @@ impl StreamPipeline {
     pub fn with_depth_beside(pipeline: Pipeline, beside: bool) -> Self {
         let schedule = pipeline.scheduler();
         let (depth, detect) = pipeline.into_stages();
-        let depth = if beside && schedule.mode() == ScheduleMode::Adaptive { Depth::Beside(DepthThread::spawn(depth)) } else { Depth::Inline(depth) };
+        let depth = if beside && schedule.mode() == ScheduleMode::Adaptive {
+            match DepthThread::spawn(depth) {
+                Ok(thread) => Depth::Beside(thread),
+                Err((depth, e)) => {
+                    tracing::warn!("cannot start the depth thread, depth runs inline: {e}");
+                    Depth::Inline(depth)
+                }
+            }
+        } else {
+            Depth::Inline(depth)
+        };
         StreamPipeline { detect, depth, schedule }
     }
 
@@ -143,20 +154,29 @@ impl StreamPipeline {
 }
 
 impl DepthThread {
-    fn spawn(mut stage: DepthStage) -> Self {
+    /// Starts the thread; where the system refuses one, the stage comes back to run inline.
+    fn spawn(stage: DepthStage) -> std::result::Result<Self, (DepthStage, std::io::Error)> {
         let (to, requests) = mpsc::sync_channel::<(RgbImage, String)>(1);
         let (replies, from) = mpsc::sync_channel(1);
-        let thread = std::thread::Builder::new()
-            .name("darf-depth".into())
-            .spawn(move || {
-                for (frame, source) in requests {
-                    if replies.send(stage.run(&frame, &source)).is_err() {
-                        break;
-                    }
+        // The stage waits here until the thread takes it, so a thread that never started
+        // leaves it to the caller.
+        let slot = Arc::new(Mutex::new(Some(stage)));
+        let taken = Arc::clone(&slot);
+        let spawned = std::thread::Builder::new().name("darf-depth".into()).spawn(move || {
+            let Some(mut stage) = taken.lock().ok().and_then(|mut s| s.take()) else { return };
+            for (frame, source) in requests {
+                if replies.send(stage.run(&frame, &source)).is_err() {
+                    break;
                 }
-            })
-            .ok();
-        DepthThread { to: Some(to), from, thread, pending: None }
+            }
+        });
+        match spawned {
+            Ok(thread) => Ok(DepthThread { to: Some(to), from, thread: Some(thread), pending: None }),
+            Err(e) => match slot.lock().ok().and_then(|mut s| s.take()) {
+                Some(stage) => Err((stage, e)),
+                None => unreachable!("a thread that failed to start took the depth stage"),
+            },
+        }
     }
 
     fn send(&mut self, frame: &RgbImage, index: u64, t: f64, source: &str) -> Result<()> {
