@@ -109,7 +109,10 @@ pub struct ScheduleConfig {
     /// …or by this many sigmas of its predicted position, whichever is more.
     pub crop_sigmas: f32,
     /// A track's crop runs at a reduced scale where its object would still be this many
-    /// network pixels tall (near objects are large); 0 keeps the full frame's scale.
+    /// network pixels tall (near objects are large); 0 keeps the full frame's scale. A crop
+    /// merged with another runs at the larger of their scales, which is most of the time on
+    /// street video: alone, YOLOv8n missed 31 of 78 near KITTI objects at 32 px, 4 at 48 and
+    /// none at 64, yet 48 or 64 here measured worse on KITTI 0000 (more cost, less recall).
     pub crop_object_px: f32,
     /// The least scale a crop runs at, relative to the full frame's.
     pub min_crop_scale: f32,
