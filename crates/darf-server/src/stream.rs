@@ -131,14 +131,33 @@ struct InFlight {
     result: oneshot::Receiver<Result<FrameResult, FrameError>>,
 }
 
-/// Why the loop ended, which decides the close frame.
+/// How the loop ended: with the close frame to send, or with nothing more to send.
 enum End {
-    /// The client closed or all frames were answered after shutdown began.
-    Done { going_away: bool },
+    /// The client closed, all frames were answered after shutdown began (1000, 1001), or the
+    /// client broke the protocol, sent too much or went quiet (1002, 1007, 1009, 1001).
+    Close(CloseFrame),
     /// The client vanished or stopped reading: nothing more can be sent.
     Gone,
-    /// The client broke the protocol, sent too much or went quiet: closed with this code.
-    Refused { code: u16, reason: String },
+}
+
+impl End {
+    /// Every frame answered: a normal close, or "going away" at shutdown.
+    fn done(going_away: bool) -> End {
+        End::Close(if going_away {
+            CloseFrame { code: close_code::AWAY, reason: Utf8Bytes::from_static("server shutting down") }
+        } else {
+            CloseFrame { code: close_code::NORMAL, reason: Utf8Bytes::from_static("") }
+        })
+    }
+
+    /// Closed by the server with `code`; a close frame's reason fits in 123 bytes.
+    fn refused(code: u16, reason: &str) -> End {
+        let mut cut = reason.len().min(123);
+        while !reason.is_char_boundary(cut) {
+            cut -= 1;
+        }
+        End::Close(CloseFrame { code, reason: Utf8Bytes::from(&reason[..cut]) })
+    }
 }
 
 async fn run(app: Arc<App>, socket: WebSocket, mode: Mode, options: FrameOptions) {
@@ -184,13 +203,13 @@ async fn run(app: Arc<App>, socket: WebSocket, mode: Mode, options: FrameOptions
                             detail: "the server is shutting down".into(),
                         };
                         let _ = send(&app, &mut sink, &msg).await;
-                        break End::Done { going_away: true };
+                        break End::done(true);
                     }
                 }
             }
         }
         if !reading && in_flight.is_none() && pending.is_empty() {
-            break End::Done { going_away };
+            break End::done(going_away);
         }
         let can_read = reading && (mode == Mode::RealTime || pending.len() < capacity);
         let idle = reading && in_flight.is_none() && pending.is_empty();
@@ -202,7 +221,7 @@ async fn run(app: Arc<App>, socket: WebSocket, mode: Mode, options: FrameOptions
             }
             _ = tokio::time::sleep_until(last_message + app.settings.stream_idle_timeout), if idle => {
                 let reason = format!("no message for {} s", app.settings.stream_idle_timeout.as_secs());
-                break End::Refused { code: axum::extract::ws::close_code::AWAY, reason };
+                break End::refused(close_code::AWAY, &reason);
             }
             outcome = async {
                 match in_flight.as_mut() {
@@ -299,28 +318,11 @@ async fn run(app: Arc<App>, socket: WebSocket, mode: Mode, options: FrameOptions
     };
 
     let left: Vec<Value> = dropped.into_iter().chain(pending.drain(..).map(|p| p.id)).collect();
-    if let End::Refused { code, reason } = &end {
-        tracing::debug!(stream = %name, code, %reason, "stream refused");
+    if let End::Close(close) = end {
+        tracing::debug!(stream = %name, code = close.code, reason = %close.reason, "stream closing");
         if !left.is_empty() {
             let _ = send(&app, &mut sink, &Outgoing::Dropped { ids: &left, reason: "closing" }).await;
         }
-        // A close frame's reason fits in 123 bytes.
-        let mut cut = reason.len().min(123);
-        while !reason.is_char_boundary(cut) {
-            cut -= 1;
-        }
-        let close = CloseFrame { code: *code, reason: Utf8Bytes::from(&reason[..cut]) };
-        let _ = tokio::time::timeout(app.settings.io_timeout, sink.send(Message::Close(Some(close)))).await;
-    }
-    if let End::Done { going_away } = end {
-        if !left.is_empty() {
-            let _ = send(&app, &mut sink, &Outgoing::Dropped { ids: &left, reason: "closing" }).await;
-        }
-        let close = if going_away {
-            CloseFrame { code: axum::extract::ws::close_code::AWAY, reason: Utf8Bytes::from_static("server shutting down") }
-        } else {
-            CloseFrame { code: axum::extract::ws::close_code::NORMAL, reason: Utf8Bytes::from_static("") }
-        };
         let _ = tokio::time::timeout(app.settings.io_timeout, sink.send(Message::Close(Some(close)))).await;
     }
     drop(source);
@@ -342,7 +344,7 @@ fn refusal(error: axum::Error) -> Option<End> {
         Error::Protocol(e) => (close_code::PROTOCOL, e.to_string()),
         _ => return None,
     };
-    Some(End::Refused { code, reason })
+    Some(End::refused(code, &reason))
 }
 
 fn submit(
