@@ -220,7 +220,8 @@ fn check_content_type(headers: &HeaderMap) -> Result<image::ImageFormat, ApiErro
     }
 }
 
-async fn healthz() -> Json<serde_json::Value> {
+/// `GET /healthz`: the process is alive (also while the models load).
+pub(crate) async fn healthz() -> Json<serde_json::Value> {
     Json(serde_json::json!({ "status": "ok" }))
 }
 

@@ -152,11 +152,7 @@ impl Server {
             shutdown_app.shutting_down.store(true, std::sync::atomic::Ordering::SeqCst);
             shutdown_app.shutdown.cancel();
         });
-        let limits = listen::ConnectionLimits { max_connections: app.settings.max_connections, header_timeout: app.settings.header_timeout };
-        let connections = TaskTracker::new();
-        listen::serve(&listener, router, limits, app.shutdown.clone(), &connections).await;
-        connections.close();
-        connections.wait().await;
+        listen::serve(&listener, router, listen::ConnectionLimits::of(&app.settings), app.shutdown.clone()).await;
         app.streams.close();
         app.streams.wait().await;
         // Cameras stop reading; what they queued is still answered.

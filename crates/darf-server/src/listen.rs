@@ -34,9 +34,16 @@ pub struct ConnectionLimits {
     pub header_timeout: Duration,
 }
 
-/// Serves `router` on `listener` until `shutdown` is cancelled; connections still open then
-/// finish their requests and close, tracked by `connections`.
-pub async fn serve(listener: &TcpListener, router: Router, limits: ConnectionLimits, shutdown: CancellationToken, connections: &TaskTracker) {
+impl ConnectionLimits {
+    pub fn of(settings: &crate::Settings) -> Self {
+        ConnectionLimits { max_connections: settings.max_connections, header_timeout: settings.header_timeout }
+    }
+}
+
+/// Serves `router` on `listener` until `shutdown` is cancelled; then connections still open
+/// finish their requests and close, and it returns once they have.
+pub async fn serve(listener: &TcpListener, router: Router, limits: ConnectionLimits, shutdown: CancellationToken) {
+    let connections = TaskTracker::new();
     let slots = Arc::new(Semaphore::new(limits.max_connections.max(1)));
     let mut http = hyper::server::conn::http1::Builder::new();
     http.timer(TokioTimer::new()).header_read_timeout(Some(limits.header_timeout)).keep_alive(true);
@@ -80,6 +87,8 @@ pub async fn serve(listener: &TcpListener, router: Router, limits: ConnectionLim
             }
         });
     }
+    connections.close();
+    connections.wait().await;
 }
 
 /// Answers connections while the models load: `/healthz` 200, anything else 503 `not_ready`.
@@ -90,20 +99,15 @@ pub struct Loading {
 
 impl Loading {
     pub fn start(listener: Arc<TcpListener>, settings: &crate::Settings) -> Loading {
-        let limits = ConnectionLimits { max_connections: settings.max_connections, header_timeout: settings.header_timeout };
+        let limits = ConnectionLimits::of(settings);
         let router = Router::new()
-            .route("/healthz", axum::routing::get(|| async { axum::Json(serde_json::json!({ "status": "ok" })) }))
+            .route("/healthz", axum::routing::get(crate::http::healthz))
             .fallback(|| async {
                 crate::ApiError::new(axum::http::StatusCode::SERVICE_UNAVAILABLE, "not_ready", "the models are still loading; retry shortly")
             });
         let stop = CancellationToken::new();
         let token = stop.clone();
-        let task = tokio::spawn(async move {
-            let connections = TaskTracker::new();
-            serve(&listener, router, limits, token, &connections).await;
-            connections.close();
-            connections.wait().await;
-        });
+        let task = tokio::spawn(async move { serve(&listener, router, limits, token).await });
         Loading { stop, task }
     }
 
