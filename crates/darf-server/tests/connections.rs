@@ -164,8 +164,7 @@ async fn websocket_abuse_gets_the_close_code_rfc_6455_names() {
 
 /// Starts `darf-server` on a port chosen here (so it can be reached before it says it is
 /// listening), under a shell's `ulimit -n` when given; a receiver that fires once it listens.
-fn spawn(args: &[&str], open_files: Option<u32>) -> (std::process::Child, String, std::sync::mpsc::Receiver<()>) {
-    use std::io::BufRead;
+fn spawn(args: &[&str], open_files: Option<u32>) -> (std::process::Child, String, std::sync::mpsc::Receiver<String>) {
     let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
     let addr = format!("127.0.0.1:{port}");
     let models = common::shared().join("models");
@@ -179,16 +178,8 @@ fn spawn(args: &[&str], open_files: Option<u32>) -> (std::process::Child, String
         .stderr(std::process::Stdio::null())
         .spawn()
         .unwrap();
-    let stdout = child.stdout.take().unwrap();
-    let (tx, rx) = std::sync::mpsc::channel();
-    std::thread::spawn(move || {
-        for line in std::io::BufReader::new(stdout).lines().map_while(Result::ok) {
-            if line.contains("listening on") {
-                let _ = tx.send(());
-            }
-        }
-    });
-    (child, addr, rx)
+    let listening = common::announced_address(child.stdout.take().unwrap());
+    (child, addr, listening)
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

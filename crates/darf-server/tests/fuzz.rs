@@ -64,12 +64,6 @@ fn cases() -> usize {
     std::env::var("DARF_FUZZ_CASES").ok().and_then(|v| v.parse().ok()).unwrap_or(40)
 }
 
-fn peak_rss_mb(pid: u32) -> f64 {
-    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap();
-    let kb: f64 = status.lines().find(|l| l.starts_with("VmHWM:")).and_then(|l| l.split_whitespace().nth(1)).unwrap().parse().unwrap();
-    kb / 1024.0
-}
-
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn mutated_frames_get_a_result_or_a_clean_error() {
     let mut server = Server::start(&[]);
@@ -113,7 +107,7 @@ async fn mutated_frames_get_a_result_or_a_clean_error() {
     eprintln!("stream: {} results, {} errors", report.results.len(), report.errors.len());
 
     assert!(server.alive(), "the server died");
-    let peak = peak_rss_mb(server.pid());
+    let peak = server.peak_memory_mb();
     eprintln!("server peak memory {peak:.0} MB");
     assert!(peak < 1500.0, "peak memory {peak:.0} MB");
     let health = reqwest::get(server.url("/healthz")).await.unwrap();

@@ -234,13 +234,6 @@ fn an_empty_token_is_refused_at_start() {
     }
 }
 
-/// Peak resident memory of a process, kB.
-fn peak_rss_kb(pid: u32) -> u64 {
-    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).expect("/proc status");
-    let line = status.lines().find(|l| l.starts_with("VmHWM:")).expect("VmHWM");
-    line.split_whitespace().nth(1).and_then(|v| v.parse().ok()).expect("a number")
-}
-
 /// The head of the first response on a raw connection after sending `request`.
 async fn raw_response_head(server: &Server, request: &[u8]) -> String {
     use tokio::io::{AsyncReadExt, AsyncWriteExt};
@@ -260,7 +253,7 @@ async fn bombs_mislabelled_bodies_and_huge_declarations_are_refused_up_front() {
     let mut server = Server::start(&[]);
     let (s, b) = post(&server, "", Some("image/png"), kitti_png("000001")).await;
     assert_eq!(s, 200, "{b}");
-    let before = peak_rss_kb(server.pid());
+    let before = server.peak_memory_mb();
 
     // An 8000×8000 PNG compresses to a few hundred kB and is within --max-pixels, but decoding
     // it would take over 380 MB: refused from its header, the memory never taken.
@@ -271,7 +264,7 @@ async fn bombs_mislabelled_bodies_and_huge_declarations_are_refused_up_front() {
     assert!(bomb_png.len() < 16 * 1024 * 1024);
     let (s, b) = post(&server, "", Some("image/png"), bomb_png).await;
     assert_error(s, &b, 400, "image_too_large", "--max-decode-bytes");
-    let grown_mb = (peak_rss_kb(server.pid()) as f64 - before as f64) / 1024.0;
+    let grown_mb = server.peak_memory_mb() - before;
     eprintln!("peak memory grew {grown_mb:.0} MB on the bomb");
     assert!(grown_mb < 64.0, "the bomb was decoded: peak memory grew {grown_mb:.0} MB");
 

@@ -70,6 +70,19 @@ pub const EMPTY_PNG: [u8; 65] = [
     0x00, 0x00, 0x00, 0x49, 0x45, 0x4e, 0x44, 0xae, 0x42, 0x60, 0x82,
 ];
 
+/// The address a `darf-server` announces on its standard output once its models are loaded.
+pub fn announced_address(stdout: std::process::ChildStdout) -> mpsc::Receiver<String> {
+    let (tx, rx) = mpsc::channel();
+    std::thread::spawn(move || {
+        for line in BufReader::new(stdout).lines().map_while(Result::ok) {
+            if let Some(addr) = line.strip_prefix("darf-server listening on http://") {
+                let _ = tx.send(addr.to_owned());
+            }
+        }
+    });
+    rx
+}
+
 /// A `darf-server` child process, killed when dropped.
 pub struct Server {
     child: Child,
@@ -108,14 +121,7 @@ impl Server {
             let _ = BufReader::new(stderr).read_to_string(&mut text);
             let _ = err_tx.send(text);
         });
-        let (tx, rx) = mpsc::channel();
-        std::thread::spawn(move || {
-            for line in BufReader::new(stdout).lines().map_while(Result::ok) {
-                if let Some(addr) = line.strip_prefix("darf-server listening on http://") {
-                    let _ = tx.send(addr.to_owned());
-                }
-            }
-        });
+        let rx = announced_address(stdout);
         match rx.recv_timeout(Duration::from_secs(120)) {
             Ok(addr) => Server { child, addr, stderr: err_rx },
             Err(_) => {
@@ -136,6 +142,14 @@ impl Server {
 
     pub fn pid(&self) -> u32 {
         self.child.id()
+    }
+
+    /// The process's peak resident memory so far (`VmHWM`), MB.
+    pub fn peak_memory_mb(&self) -> f64 {
+        let status = std::fs::read_to_string(format!("/proc/{}/status", self.pid())).expect("/proc status");
+        let line = status.lines().find(|l| l.starts_with("VmHWM:")).expect("VmHWM");
+        let kb: f64 = line.split_whitespace().nth(1).and_then(|v| v.parse().ok()).expect("a number");
+        kb / 1024.0
     }
 
     /// Sends SIGTERM and waits for the process to exit; returns its status and stderr.
