@@ -2,12 +2,13 @@
 #![cfg(feature = "video")]
 
 mod common;
+#[path = "../../../tests/support/clip_server.rs"]
+mod clip_server;
 
-use std::io::{BufRead, BufReader, Read, Write};
-use std::net::TcpListener;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
+use clip_server::ClipServer;
 use common::{darf, jsonl as lines, shared, stderr};
 use darf_core::video::{VideoItem, VideoOptions, VideoReader};
 
@@ -140,54 +141,10 @@ fn frame_selection_and_serial_stages_give_the_same_results() {
     }
 }
 
-/// Serves one file over HTTP (with byte ranges, as FFmpeg asks for them) on a free local port;
-/// after `stall_after` bytes of a response it stops sending but keeps the connection open.
-fn serve(path: PathBuf, stall_after: Option<usize>) -> String {
-    let listener = TcpListener::bind("127.0.0.1:0").unwrap();
-    let url = format!("http://{}/clip.mp4", listener.local_addr().unwrap());
-    std::thread::spawn(move || {
-        let bytes = std::fs::read(path).unwrap();
-        for stream in listener.incoming() {
-            let Ok(mut stream) = stream else { continue };
-            let bytes = bytes.clone();
-            std::thread::spawn(move || {
-                let mut reader = BufReader::new(stream.try_clone().unwrap());
-                let mut start = 0usize;
-                loop {
-                    let mut line = String::new();
-                    if reader.read_line(&mut line).unwrap_or(0) == 0 || line == "\r\n" {
-                        break;
-                    }
-                    if let Some(range) = line.to_ascii_lowercase().strip_prefix("range: bytes=") {
-                        start = range.trim().split('-').next().and_then(|s| s.parse().ok()).unwrap_or(0);
-                    }
-                }
-                let start = start.min(bytes.len());
-                let body = &bytes[start..];
-                let status = if start > 0 { "206 Partial Content" } else { "200 OK" };
-                let header = format!(
-                    "HTTP/1.1 {status}\r\nContent-Type: video/mp4\r\nAccept-Ranges: bytes\r\nContent-Length: {}\r\nContent-Range: bytes {start}-{}/{}\r\nConnection: close\r\n\r\n",
-                    body.len(),
-                    bytes.len().saturating_sub(1),
-                    bytes.len()
-                );
-                let _ = stream.write_all(header.as_bytes());
-                match stall_after {
-                    Some(n) => {
-                        let _ = stream.write_all(&body[..n.min(body.len())]);
-                        let _ = stream.flush();
-                        std::thread::sleep(std::time::Duration::from_secs(60));
-                    }
-                    None => {
-                        let _ = stream.write_all(body);
-                    }
-                }
-                let mut rest = Vec::new();
-                let _ = reader.read_to_end(&mut rest);
-            });
-        }
-    });
-    url
+/// Serves `path` over HTTP on a free local port; after `stall_after` bytes of a response it
+/// stops sending but keeps the connection open.
+fn serve(path: PathBuf, stall_after: Option<usize>) -> ClipServer {
+    ClipServer::start(0, std::sync::Arc::new(std::fs::read(path).unwrap()), stall_after)
 }
 
 #[test]
@@ -195,8 +152,9 @@ fn a_stream_url_gives_the_same_38_results() {
     let dir = tempfile::tempdir().unwrap();
     let (file, http) = (dir.path().join("file.jsonl"), dir.path().join("http.jsonl"));
     assert!(darf(&[test_video().to_str().unwrap(), "--jsonl", file.to_str().unwrap(), "-q"]).status.success());
-    let url = serve(test_video(), None);
-    let out = darf(&[&url, "--jsonl", http.to_str().unwrap(), "-q"]);
+    let clip = serve(test_video(), None);
+    let url = &clip.url;
+    let out = darf(&[url, "--jsonl", http.to_str().unwrap(), "-q"]);
     assert!(out.status.success(), "{}", stderr(&out));
     let (a, b) = (lines(&file), lines(&http));
     assert_eq!(b.len(), 38);
@@ -211,9 +169,9 @@ fn a_stream_that_stops_sending_times_out_with_closed_outputs() {
     let dir = tempfile::tempdir().unwrap();
     let (jsonl, mcap) = (dir.path().join("out.jsonl"), dir.path().join("out.mcap"));
     let bytes = std::fs::metadata(test_video()).unwrap().len() as usize;
-    let url = serve(test_video(), Some(bytes / 2));
+    let clip = serve(test_video(), Some(bytes / 2));
     let started = std::time::Instant::now();
-    let out = darf(&[&url, "--jsonl", jsonl.to_str().unwrap(), "--mcap", mcap.to_str().unwrap(), "--timeout", "3", "-q"]);
+    let out = darf(&[&clip.url, "--jsonl", jsonl.to_str().unwrap(), "--mcap", mcap.to_str().unwrap(), "--timeout", "3", "-q"]);
     let err = stderr(&out);
     assert!(!out.status.success());
     assert!(started.elapsed().as_secs() < 40, "took {:?}", started.elapsed());
@@ -309,9 +267,9 @@ fn a_zero_byte_file_and_a_stream_of_garbage_are_refused_clearly() {
     // An HTTP "stream" whose bytes are noise: refused once FFmpeg has looked, not waited on.
     let noise = dir.path().join("noise.bin");
     std::fs::write(&noise, (0..200_000u32).map(|i| (i.wrapping_mul(2654435761) >> 13) as u8).collect::<Vec<_>>()).unwrap();
-    let url = serve(noise, None);
+    let clip = serve(noise, None);
     let started = std::time::Instant::now();
-    let out = darf(&[&url, "-q", "--timeout", "5"]);
+    let out = darf(&[&clip.url, "-q", "--timeout", "5"]);
     let err = stderr(&out);
     assert!(!out.status.success(), "{err}");
     assert!(err.contains("clip.mp4") && !err.contains("panicked"), "{err}");

@@ -2,9 +2,12 @@
 //! disappearing and coming back, streams its results to subscribers, and is removed cleanly.
 
 mod common;
+#[path = "../../../tests/support/clip_server.rs"]
+mod clip_server;
 
 use std::time::{Duration, Instant};
 
+use clip_server::ClipServer;
 use common::{connect, schema, shared, Server};
 use futures_util::StreamExt;
 use serde_json::{json, Value};
@@ -111,71 +114,12 @@ async fn sources_that_cannot_work_are_reported_not_fatal() {
     assert_eq!(health.status(), 200);
 }
 
-/// Serves one file over HTTP with byte ranges (as FFmpeg reads an MP4) on `port` until stopped.
-struct ClipServer {
-    stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
-    thread: Option<std::thread::JoinHandle<()>>,
-}
-
-impl ClipServer {
-    fn start(port: u16, bytes: std::sync::Arc<Vec<u8>>) -> ClipServer {
-        use std::io::{BufRead, Write};
-        let listener = std::net::TcpListener::bind(("127.0.0.1", port)).expect("the clip's port");
-        listener.set_nonblocking(true).unwrap();
-        let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
-        let flag = std::sync::Arc::clone(&stop);
-        let thread = std::thread::spawn(move || {
-            while !flag.load(std::sync::atomic::Ordering::SeqCst) {
-                let Ok((stream, _)) = listener.accept() else {
-                    std::thread::sleep(Duration::from_millis(10));
-                    continue;
-                };
-                let bytes = std::sync::Arc::clone(&bytes);
-                std::thread::spawn(move || {
-                    stream.set_nonblocking(false).unwrap();
-                    let mut reader = std::io::BufReader::new(stream.try_clone().unwrap());
-                    let mut start = 0usize;
-                    loop {
-                        let mut line = String::new();
-                        if reader.read_line(&mut line).unwrap_or(0) == 0 || line == "\r\n" {
-                            break;
-                        }
-                        if let Some(range) = line.to_ascii_lowercase().strip_prefix("range: bytes=") {
-                            start = range.trim().split('-').next().and_then(|s| s.parse().ok()).unwrap_or(0);
-                        }
-                    }
-                    let start = start.min(bytes.len());
-                    let status = if start > 0 { "206 Partial Content" } else { "200 OK" };
-                    let head = format!(
-                        "HTTP/1.1 {status}\r\nContent-Type: video/mp4\r\nAccept-Ranges: bytes\r\nContent-Length: {}\r\nContent-Range: bytes {start}-{}/{}\r\nConnection: close\r\n\r\n",
-                        bytes.len() - start,
-                        bytes.len().saturating_sub(1),
-                        bytes.len()
-                    );
-                    let mut stream = stream;
-                    let _ = stream.write_all(head.as_bytes());
-                    let _ = stream.write_all(&bytes[start..]);
-                });
-            }
-        });
-        ClipServer { stop, thread: Some(thread) }
-    }
-
-    fn kill(mut self) {
-        self.stop.store(true, std::sync::atomic::Ordering::SeqCst);
-        if let Some(t) = self.thread.take() {
-            let _ = t.join();
-        }
-    }
-}
-
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn an_http_source_is_reconnected_after_it_goes_down_and_comes_back() {
     let server = Server::start(&[]);
     let bytes = std::sync::Arc::new(std::fs::read(shared().join("data/video/test_video.mp4")).unwrap());
-    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
-    let clip = ClipServer::start(port, std::sync::Arc::clone(&bytes));
-    let uri = format!("http://127.0.0.1:{port}/clip.mp4");
+    let clip = ClipServer::start(0, std::sync::Arc::clone(&bytes), None);
+    let (port, uri) = (clip.port, clip.url.clone());
     let r = reqwest::Client::new().post(server.url("/v1/cameras")).json(&json!({"id": "net", "uri": uri})).send().await.unwrap();
     assert_eq!(r.status(), 201);
     let status = wait_for(&server, "net", Duration::from_secs(60), "served frames", |s| s["frames"].as_u64() >= Some(5)).await;
@@ -189,7 +133,7 @@ async fn an_http_source_is_reconnected_after_it_goes_down_and_comes_back() {
     eprintln!("down: {status}");
     // It comes back: the camera reads it again.
     let before = status["frames"].as_u64().unwrap();
-    let clip = ClipServer::start(port, bytes);
+    let clip = ClipServer::start(port, bytes, None);
     let status = wait_for(&server, "net", Duration::from_secs(60), "reconnected", |s| s["frames"].as_u64() >= Some(before + 5)).await;
     eprintln!("back: {status}");
     assert!(status["reconnects"].as_u64() >= Some(2), "{status}");
