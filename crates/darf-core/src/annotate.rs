@@ -117,9 +117,16 @@ pub fn place_labels(result: &FrameResult, ttc_warning_s: f32) -> Vec<PlacedLabel
 /// A detection's label, then shorter forms of it for crowded places.
 fn label_variants(det: &RangedDetection) -> Vec<String> {
     let distance = det.distance_m.map_or_else(|| "?".to_owned(), |d| format!("{d:.1}m"));
+    let confidence = if det.predicted { "pred".to_owned() } else { format!("{:.2}", det.confidence) };
     let id = det.track_id.map(|id| format!("#{id} ")).unwrap_or_default();
     let ttc = det.ttc_s.map(|t| format!(" TTC {t:.1}s")).unwrap_or_default();
-    let mut variants = vec![label(det), format!("{id}{} {distance}{ttc}", det.class), format!("{id}{distance}{ttc}"), distance];
+    let class = &det.class;
+    let mut variants = vec![
+        format!("{id}{class} {confidence} {distance}{ttc}"),
+        format!("{id}{class} {distance}{ttc}"),
+        format!("{id}{distance}{ttc}"),
+        distance,
+    ];
     variants.dedup();
     variants
 }
@@ -191,16 +198,7 @@ fn draw_label(image: &mut RgbImage, placed: &PlacedLabel, background: Rgb<u8>) {
 /// The label of a detection: track id, class, confidence (`pred` for a box its track
 /// predicted), metres, and TTC when closing.
 pub fn label(det: &RangedDetection) -> String {
-    let distance = det.distance_m.map_or_else(|| "?".to_owned(), |d| format!("{d:.1}m"));
-    let confidence = if det.predicted { "pred".to_owned() } else { format!("{:.2}", det.confidence) };
-    let mut text = format!("{} {confidence} {}", det.class, distance);
-    if let Some(id) = det.track_id {
-        text = format!("#{id} {text}");
-    }
-    if let Some(ttc) = det.ttc_s {
-        text.push_str(&format!(" TTC {ttc:.1}s"));
-    }
-    text
+    label_variants(det).swap_remove(0)
 }
 
 /// Darkens the frame outside the ROI, so what the detector did not look at stands out.
