@@ -33,26 +33,36 @@ pub fn has_image_extension(path: &Path) -> bool {
 
 /// Decodes an image file to RGB, refusing unreadable, non-image and empty files.
 pub fn read_image(path: &Path) -> Result<RgbImage> {
-    read_image_with_focal(path).map(|(image, _)| image)
+    read(path, false).map(|(image, _)| image)
 }
 
 /// [`read_image`], with what the file's EXIF block says of the focal length (`None` where it
 /// says nothing; see [`crate::ranging::focal`]).
 pub fn read_image_with_focal(path: &Path) -> Result<(RgbImage, Option<FocalReading>)> {
+    read(path, true)
+}
+
+fn read(path: &Path, focal: bool) -> Result<(RgbImage, Option<FocalReading>)> {
     let bytes = std::fs::read(path).map_err(|e| Error::Image {
         source_name: path.display().to_string(),
         detail: format!("cannot read: {e}"),
     })?;
-    decode_image_with_focal(&bytes, &path.display().to_string())
+    decode(&bytes, &path.display().to_string(), focal)
 }
 
 /// Decodes an encoded image held in memory (JPEG, PNG, BMP).
 pub fn decode_image(bytes: &[u8], source_name: &str) -> Result<RgbImage> {
-    decode_image_with_focal(bytes, source_name).map(|(image, _)| image)
+    decode(bytes, source_name, false).map(|(image, _)| image)
 }
 
 /// [`decode_image`], with the focal length from the image's EXIF block.
 pub fn decode_image_with_focal(bytes: &[u8], source_name: &str) -> Result<(RgbImage, Option<FocalReading>)> {
+    decode(bytes, source_name, true)
+}
+
+/// Decodes `bytes`, reading the EXIF block only where `focal` asks for it (for a JPEG that is
+/// a second pass over its headers).
+fn decode(bytes: &[u8], source_name: &str, focal: bool) -> Result<(RgbImage, Option<FocalReading>)> {
     let err = |detail: String| Error::Image { source_name: source_name.to_owned(), detail };
     if !jpeg_is_complete(bytes) {
         return Err(err(format!("truncated JPEG ({} bytes, no end-of-image marker)", bytes.len())));
@@ -65,7 +75,7 @@ pub fn decode_image_with_focal(bytes: &[u8], source_name: &str) -> Result<(RgbIm
     }
     let mut decoder = reader.into_decoder().map_err(|e| err(format!("cannot decode: {e}")))?;
     // Metadata is a hint: an unreadable block only loses the hint.
-    let exif = decoder.exif_metadata().ok().flatten();
+    let exif = if focal { decoder.exif_metadata().ok().flatten() } else { None };
     let image = DynamicImage::from_decoder(decoder).map_err(|e| err(format!("cannot decode: {e}")))?;
     if image.width() == 0 || image.height() == 0 {
         return Err(err(format!("image is {}×{}", image.width(), image.height())));
