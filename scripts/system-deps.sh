@@ -1,10 +1,11 @@
 #!/usr/bin/env bash
 # Installs the system packages darf builds and tests against (Debian/Ubuntu): FFmpeg's
-# libraries for the `video` feature (found through pkg-config, bound through clang), and the
-# ffmpeg tool the video tests use to make clips in other codecs.
+# libraries for the `video` feature (found through pkg-config, bound through clang), the
+# ffmpeg tool the video tests use to make clips in other codecs, and Chromium with its
+# WebDriver, which the viewer's browser test drives headless.
 set -euo pipefail
 
-packages=(pkg-config clang libavcodec-dev libavformat-dev libavutil-dev libswscale-dev ffmpeg)
+packages=(pkg-config clang libavcodec-dev libavformat-dev libavutil-dev libswscale-dev ffmpeg chromium chromium-driver)
 missing=()
 for p in "${packages[@]}"; do
   dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")

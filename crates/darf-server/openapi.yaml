@@ -294,6 +294,39 @@ paths:
       responses:
         "101": { description: Switching to WebSocket. }
         "404": { description: No such camera., content: { application/json: { schema: { $ref: "#/components/schemas/Error" } } } }
+  /v1/cameras/{id}/live:
+    parameters:
+      - { name: id, in: path, required: true, schema: { type: string } }
+      - { name: fps, in: query, required: false, description: "Most frames a second to send, in (0, 30]; default 10.", schema: { type: number } }
+      - { name: access_token, in: query, required: false, description: "The bearer token, for browsers (they cannot set headers on a WebSocket).", schema: { type: string } }
+    get:
+      summary: "The viewer's feed (WebSocket): per frame shown, a text message `{\"type\": \"frame\", \"view\": {fx, cx, fx_source, ttc_warning_s, hfov_deg?}, \"frame\": {\"type\": \"result\", \"camera_id\", \"result\": FrameResult}}`, then a binary message with the picture as JPEG."
+      description: Each viewer gets at most `fps` frames a second, always the newest, so a slow browser skips frames and never holds the camera up. `view` gives the focal length and principal point (configured, or from the assumed field of view) that place objects on the ground.
+      security: [{ bearer: [] }, {}]
+      responses:
+        "101": { description: Switching to WebSocket. }
+        "400": { description: A bad `fps`., content: { application/json: { schema: { $ref: "#/components/schemas/Error" } } } }
+        "404": { description: No such camera., content: { application/json: { schema: { $ref: "#/components/schemas/Error" } } } }
+  /v1/uploads:
+    post:
+      summary: A video in the body becomes a camera that plays it once (or looped, `?loop`), every frame on the video's own clock, starting when its first viewer or subscriber connects (or after 10 s).
+      description: The file is kept until the camera is removed. Images go to `/v1/detect`.
+      security: [{ bearer: [] }, {}]
+      parameters:
+        - { name: id, in: query, required: false, description: "The camera's id; default `upload-<n>`.", schema: { type: string } }
+        - { name: loop, in: query, required: false, schema: { type: boolean } }
+      requestBody: { required: true, content: { video/*: { schema: { type: string, format: binary } }, application/octet-stream: { schema: { type: string, format: binary } } } }
+      responses:
+        "201": { description: The camera; its first status., content: { application/json: { schema: { $ref: "#/components/schemas/CameraStatus" } } } }
+        "400": { description: A bad id or query, or an empty body., content: { application/json: { schema: { $ref: "#/components/schemas/Error" } } } }
+        "409": { description: The id is taken (`conflict`)., content: { application/json: { schema: { $ref: "#/components/schemas/Error" } } } }
+        "413": { description: Larger than `--max-upload-bytes`., content: { application/json: { schema: { $ref: "#/components/schemas/Error" } } } }
+        "415": { description: Not a video Content-Type, or not a video FFmpeg can play., content: { application/json: { schema: { $ref: "#/components/schemas/Error" } } } }
+  /:
+    get:
+      summary: The viewer page (HTML, with its scripts and style under `/viewer/`), outside the token check; it asks for the token when the server has one.
+      responses:
+        "200": { description: The page., content: { text/html: { schema: { type: string } } } }
   /healthz:
     get:
       summary: The process is alive.

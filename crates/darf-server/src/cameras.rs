@@ -4,10 +4,12 @@
 //! timestamps' pace (a file looped on request); a source that breaks or cannot be opened is retried with
 //! backoff, and its state says why. Frames never pile up: while one waits for a worker, a newer
 //! one takes its place (the older is counted as dropped). Each result goes to the camera's
-//! subscribers, `GET /v1/cameras/{id}/results` (WebSocket, one JSON message per frame).
+//! subscribers, `GET /v1/cameras/{id}/results` (WebSocket, one JSON message per frame), and
+//! its latest picture with its result to the viewer's feed ([`crate::live`]).
 
 use std::collections::BTreeMap;
 use std::sync::atomic::{AtomicBool, Ordering};
+use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
@@ -20,9 +22,11 @@ use axum::Json;
 use darf_core::output::Timings;
 use darf_core::video::{VideoItem, VideoOptions, VideoReader};
 use serde::{Deserialize, Serialize};
-use tokio::sync::{broadcast, mpsc, oneshot};
+use image::RgbImage;
+use tokio::sync::{broadcast, mpsc, oneshot, watch};
 
 use crate::error::{ApiError, FrameError};
+use crate::live::LiveFrame;
 use crate::metrics::Queued;
 use crate::workers::{Job, JobFrame};
 use crate::App;
@@ -30,6 +34,8 @@ use crate::App;
 /// Retries of a source that cannot be read start at this and double up to [`MAX_BACKOFF`].
 const FIRST_BACKOFF: Duration = Duration::from_millis(500);
 const MAX_BACKOFF: Duration = Duration::from_secs(10);
+/// The longest an uploaded video waits for its first viewer or subscriber before it plays.
+const UPLOAD_WAITS_FOR_VIEWER: Duration = Duration::from_secs(10);
 /// Results a slow subscriber may fall behind by before it misses some.
 const SUBSCRIBER_BACKLOG: usize = 16;
 
@@ -47,7 +53,7 @@ pub struct CameraSpec {
 }
 
 impl CameraSpec {
-    fn check(&self) -> Result<(), String> {
+    pub(crate) fn check(&self) -> Result<(), String> {
         let id_ok = !self.id.is_empty() && self.id.len() <= 64 && self.id.chars().all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_');
         if !id_ok {
             return Err(format!("camera id {:?} must be 1–64 letters, digits, - or _", self.id));
@@ -125,11 +131,15 @@ pub struct CameraStatus {
     pub timings_ms: Option<Timings>,
 }
 
-struct Camera {
+pub(crate) struct Camera {
     status: Mutex<CameraStatus>,
     stop: Arc<AtomicBool>,
     results: broadcast::Sender<Arc<str>>,
+    /// The latest picture with its result, for the viewer; only the newest is kept.
+    pub(crate) live: watch::Sender<Option<Arc<LiveFrame>>>,
     thread: Mutex<Option<JoinHandle<()>>>,
+    /// An uploaded file the camera plays, deleted with the camera.
+    owned_file: Option<PathBuf>,
 }
 
 impl Camera {
@@ -150,15 +160,30 @@ pub struct Cameras {
 }
 
 impl Cameras {
-    fn get(&self, id: &str) -> Option<Arc<Camera>> {
+    pub(crate) fn get(&self, id: &str) -> Option<Arc<Camera>> {
         self.cameras.lock().unwrap_or_else(|p| p.into_inner()).get(id).cloned()
     }
 
     /// Starts pulling `spec`; an id already taken is refused.
     pub fn add(&self, app: &Arc<App>, spec: CameraSpec) -> Result<CameraStatus, ApiError> {
-        spec.check().map_err(ApiError::bad_request)?;
+        self.add_owning(app, spec, None)
+    }
+
+    /// As [`Cameras::add`], for a camera that plays `owned_file` and deletes it when removed
+    /// (also when it cannot be added).
+    pub(crate) fn add_owning(&self, app: &Arc<App>, spec: CameraSpec, owned_file: Option<PathBuf>) -> Result<CameraStatus, ApiError> {
+        let remove_file = |owned_file: &Option<PathBuf>| {
+            if let Some(path) = owned_file {
+                let _ = std::fs::remove_file(path);
+            }
+        };
+        if let Err(e) = spec.check() {
+            remove_file(&owned_file);
+            return Err(ApiError::bad_request(e));
+        }
         let mut cameras = self.cameras.lock().unwrap_or_else(|p| p.into_inner());
         if cameras.contains_key(&spec.id) {
+            remove_file(&owned_file);
             return Err(ApiError::new(StatusCode::CONFLICT, "conflict", format!("camera {:?} is already registered", spec.id)));
         }
         let status = CameraStatus {
@@ -176,13 +201,18 @@ impl Cameras {
             status: Mutex::new(status.clone()),
             stop: Arc::new(AtomicBool::new(false)),
             results: broadcast::channel(SUBSCRIBER_BACKLOG).0,
+            live: watch::channel(None).0,
             thread: Mutex::new(None),
+            owned_file: owned_file.clone(),
         });
         let (thread_app, thread_camera) = (Arc::clone(app), Arc::clone(&camera));
         let handle = std::thread::Builder::new()
             .name(format!("camera-{}", spec.id))
             .spawn(move || pull(thread_app, thread_camera, spec))
-            .map_err(|e| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, "internal", format!("cannot start the camera's thread: {e}")))?;
+            .map_err(|e| {
+                remove_file(&owned_file);
+                ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, "internal", format!("cannot start the camera's thread: {e}"))
+            })?;
         *camera.thread.lock().unwrap_or_else(|p| p.into_inner()) = Some(handle);
         cameras.insert(status.spec.id.clone(), camera);
         Ok(status)
@@ -195,6 +225,11 @@ impl Cameras {
         camera.stop.store(true, Ordering::SeqCst);
         if let Some(handle) = camera.thread.lock().unwrap_or_else(|p| p.into_inner()).take() {
             let _ = handle.join();
+        }
+        if let Some(path) = &camera.owned_file {
+            if let Err(e) = std::fs::remove_file(path) {
+                tracing::warn!(camera = id, "cannot delete the uploaded file {}: {e}", path.display());
+            }
         }
         true
     }
@@ -218,13 +253,15 @@ fn pull(app: Arc<App>, camera: Arc<Camera>, spec: CameraSpec) {
     let schedule = Arc::new(Mutex::new(darf_core::schedule::Scheduler::new(&app.config.schedule, &app.config.tracker)));
     let name = format!("camera-{}", spec.id);
     // Results come back in order on a task of the runtime, which publishes them at once.
-    let (replies, mut in_order) = mpsc::unbounded_channel::<oneshot::Receiver<Result<darf_core::FrameResult, FrameError>>>();
+    type Reply = (Arc<RgbImage>, oneshot::Receiver<Result<darf_core::FrameResult, FrameError>>);
+    let (replies, mut in_order) = mpsc::unbounded_channel::<Reply>();
     let publisher = {
         let camera = Arc::clone(&camera);
         let id = spec.id.clone();
         app.runtime.spawn(async move {
             let mut recent: std::collections::VecDeque<Instant> = std::collections::VecDeque::new();
-            while let Some(reply) = in_order.recv().await {
+            while let Some((picture, reply)) = in_order.recv().await {
+                let mut shown = None;
                 let message = match reply.await {
                     Ok(Ok(result)) => {
                         let now = Instant::now();
@@ -240,6 +277,7 @@ fn pull(app: Arc<App>, camera: Arc<Camera>, spec: CameraSpec) {
                             s.fps = fps;
                             s.timings_ms = Some(timings);
                         });
+                        shown = Some(picture);
                         serde_json::json!({ "type": "result", "camera_id": id, "result": result })
                     }
                     Ok(Err(e)) => {
@@ -250,7 +288,11 @@ fn pull(app: Arc<App>, camera: Arc<Camera>, spec: CameraSpec) {
                     // Replaced by a newer frame while it waited: counted when it was dropped.
                     Err(_) => continue,
                 };
-                let _ = camera.results.send(Arc::from(message.to_string()));
+                let message: Arc<str> = Arc::from(message.to_string());
+                if let Some(picture) = shown {
+                    camera.live.send_replace(Some(Arc::new(LiveFrame::new(picture, Arc::clone(&message)))));
+                }
+                let _ = camera.results.send(message);
             }
         })
     };
@@ -258,6 +300,18 @@ fn pull(app: Arc<App>, camera: Arc<Camera>, spec: CameraSpec) {
     let mut index = 0u64;
     let mut backoff = FIRST_BACKOFF;
     let stopped = || camera.stop.load(Ordering::SeqCst);
+    // An upload is a recording, not a live camera: every frame is processed, as fast as the
+    // workers go, on the video's own clock.
+    let every_frame = camera.owned_file.is_some();
+    // The video clock where the current play started, and the latest frame's time on it.
+    let (mut clock_base, mut clock) = (0.0f64, 0.0f64);
+    // An upload plays for whoever sent it: it starts once someone watches, or after a while.
+    if every_frame {
+        let deadline = Instant::now() + UPLOAD_WAITS_FOR_VIEWER;
+        while !stopped() && Instant::now() < deadline && camera.live.receiver_count() == 0 && camera.results.receiver_count() == 0 {
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
     while !stopped() {
         let options = VideoOptions { timeout: app.settings.io_timeout, stop: Arc::clone(&camera.stop) };
         let reader = match VideoReader::open(&spec.uri, options) {
@@ -301,21 +355,32 @@ fn pull(app: Arc<App>, camera: Arc<Camera>, spec: CameraSpec) {
             };
             // A source plays at its own pace, as a camera sends it: a file (or a recording over
             // HTTP) is held back to its timestamps; a live stream's frames are due as they come.
-            let due = opened + Duration::from_secs_f64(frame.timestamp_ms.max(0.0) / 1e3);
-            sleep_unless_stopped(&camera.stop, due.saturating_duration_since(Instant::now()));
+            let video_s = frame.timestamp_ms.max(0.0) / 1e3;
+            if !every_frame {
+                sleep_unless_stopped(&camera.stop, (opened + Duration::from_secs_f64(video_s)).saturating_duration_since(Instant::now()));
+            }
+            clock = if every_frame { clock_base + video_s } else { epoch.elapsed().as_secs_f64() };
             let (reply, result) = oneshot::channel();
+            let picture = Arc::new(frame.image);
             let job = Job {
-                frame: JobFrame::Decoded(Arc::new(frame.image)),
+                frame: JobFrame::Decoded(Arc::clone(&picture)),
                 index,
                 source_name: name.clone(),
                 options: Default::default(),
                 reply,
                 // The camera's clock runs on across reconnects and loops.
-                schedule: Some((Arc::clone(&schedule), epoch.elapsed().as_secs_f64())),
+                schedule: Some((Arc::clone(&schedule), clock)),
                 queued: Queued::new(&app.metrics.queue_depth),
                 enqueued_at: Instant::now(),
             };
             index += 1;
+            if every_frame {
+                if submit_waiting(&app, source.id, job, &camera.stop).is_err() {
+                    break;
+                }
+                let _ = replies.send((picture, result));
+                continue;
+            }
             match app.scheduler.submit_replacing(source.id, job, 1) {
                 Ok(Some(_older)) => {
                     camera.update(|s| s.dropped += 1);
@@ -327,11 +392,13 @@ fn pull(app: Arc<App>, camera: Arc<Camera>, spec: CameraSpec) {
                     break;
                 }
             }
-            let _ = replies.send(result);
+            let _ = replies.send((picture, result));
         }
         if stopped() {
             break;
         }
+        // A loop starts a frame's time after the last frame.
+        clock_base = clock + 1.0 / 30.0;
         match broke_off {
             Some(e) => {
                 camera.update(|s| {
@@ -359,9 +426,28 @@ fn pull(app: Arc<App>, camera: Arc<Camera>, spec: CameraSpec) {
         }
     }
     drop(replies);
-    drop(source);
-    // The publisher ends once the last result is out.
+    // The publisher ends once the last result is out; the source's place in the scheduler is
+    // kept until then, as giving it up drops the frames still waiting.
     let _ = app.runtime.block_on(publisher);
+    drop(source);
+}
+
+/// Hands `job` over, waiting while the camera's queue is full; an error once the workers
+/// have stopped or the camera is removed.
+fn submit_waiting(app: &App, source: crate::workers::SourceId, mut job: Job, stop: &AtomicBool) -> Result<(), ()> {
+    loop {
+        match app.scheduler.submit(source, job, 2) {
+            Ok(()) => return Ok(()),
+            Err((crate::workers::SubmitError::Full, back)) if !stop.load(Ordering::SeqCst) => {
+                job = back;
+                std::thread::sleep(Duration::from_millis(5));
+            }
+            Err(_) => {
+                stop.store(true, Ordering::SeqCst);
+                return Err(());
+            }
+        }
+    }
 }
 
 fn sleep_unless_stopped(stop: &AtomicBool, total: Duration) {

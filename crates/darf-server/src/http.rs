@@ -22,7 +22,7 @@ use crate::error::ApiError;
 use crate::metrics::Queued;
 use crate::cameras;
 use crate::workers::{Job, JobFrame, SubmitError, HTTP_SOURCE};
-use crate::{stream, App};
+use crate::{live, stream, uploads, viewer, App};
 
 /// Every route; `/v1` ones sit behind the token check when a token is set.
 pub fn router(app: Arc<App>) -> Router {
@@ -33,11 +33,14 @@ pub fn router(app: Arc<App>) -> Router {
         .route("/v1/cameras", post(cameras::create).get(cameras::list))
         .route("/v1/cameras/{id}", get(cameras::show).delete(cameras::delete))
         .route("/v1/cameras/{id}/results", get(cameras::results))
+        .route("/v1/cameras/{id}/live", get(live::live))
+        .route("/v1/uploads", post(uploads::upload))
         .route_layer(middleware::from_fn_with_state(Arc::clone(&app), require_token));
     Router::new()
         .route("/healthz", get(healthz))
         .route("/readyz", get(readyz))
         .route("/metrics", get(metrics))
+        .merge(viewer::routes())
         .merge(v1)
         .fallback(not_found)
         .method_not_allowed_fallback(method_not_allowed)
@@ -58,6 +61,9 @@ pub struct FrameQuery {
     /// Stream only: `realtime` (default) or `lossless`.
     #[serde(default)]
     pub mode: Option<String>,
+    /// Stream only: the bearer token from a browser (read by the token check).
+    #[serde(default, rename = "access_token")]
+    pub _access_token: Option<String>,
 }
 
 impl FrameQuery {
@@ -72,7 +78,7 @@ impl FrameQuery {
 }
 
 /// A bare `?flag` means true.
-fn flag<'de, D: Deserializer<'de>>(d: D) -> Result<Option<bool>, D::Error> {
+pub(crate) fn flag<'de, D: Deserializer<'de>>(d: D) -> Result<Option<bool>, D::Error> {
     let text = String::deserialize(d)?;
     match text.as_str() {
         "" | "true" | "1" | "yes" => Ok(Some(true)),
@@ -285,8 +291,9 @@ async fn require_token(State(app): State<Arc<App>>, request: Request, next: Next
             .and_then(|v| v.trim().split_once(' '))
             // The scheme is case-insensitive (RFC 7235 §2.1).
             .filter(|(scheme, _)| scheme.eq_ignore_ascii_case("bearer"))
-            .map(|(_, token)| token.trim());
-        if !given.is_some_and(|g| constant_time_eq(g.as_bytes(), token.as_bytes())) {
+            .map(|(_, token)| token.trim().to_owned())
+            .or_else(|| websocket_token(&request));
+        if !given.as_ref().is_some_and(|g| constant_time_eq(g.as_bytes(), token.as_bytes())) {
             let detail = if given.is_some() { "the bearer token is wrong" } else { "send Authorization: Bearer <token>" };
             // Read what the client is sending (bounded) so it can read the 401.
             let (parts, body) = request.into_parts();
@@ -295,6 +302,16 @@ async fn require_token(State(app): State<Arc<App>>, request: Request, next: Next
         }
     }
     next.run(request).await
+}
+
+/// `?access_token=` on a WebSocket upgrade: a browser cannot set headers on one.
+fn websocket_token(request: &Request) -> Option<String> {
+    let upgrade = request.headers().get(header::UPGRADE).is_some_and(|v| v.as_bytes().eq_ignore_ascii_case(b"websocket"));
+    if !upgrade {
+        return None;
+    }
+    let Query(mut pairs) = Query::<std::collections::HashMap<String, String>>::try_from_uri(request.uri()).ok()?;
+    pairs.remove("access_token")
 }
 
 /// Compares without stopping at the first difference, so timing does not reveal the token.

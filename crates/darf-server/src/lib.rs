@@ -1,7 +1,8 @@
 //! # darf-server
 //!
 //! The DARF pipeline as a service: `POST /v1/detect` for single frames, `GET /v1/stream`
-//! (WebSocket) for camera streams, plus health, readiness, metrics and configuration routes.
+//! (WebSocket) for camera streams, `/v1/cameras` for sources the server pulls itself, a viewer
+//! page at `/`, plus health, readiness, metrics and configuration routes.
 //! The API is described in `openapi.yaml` beside this crate's `Cargo.toml`.
 //!
 //! Models load once, in [`Server::start`], into dedicated worker threads; the async runtime only
@@ -12,9 +13,12 @@ pub mod cameras;
 pub mod error;
 pub mod http;
 pub mod listen;
+pub mod live;
 pub mod metrics;
 pub mod options;
 pub mod stream;
+pub mod uploads;
+pub mod viewer;
 pub mod workers;
 
 use std::future::Future;
@@ -54,6 +58,8 @@ pub struct Settings {
     /// A stream with no message from the client this long is closed (1001).
     #[serde(serialize_with = "seconds")]
     pub stream_idle_timeout: Duration,
+    /// Largest video `POST /v1/uploads` takes, in bytes.
+    pub max_upload_bytes: u64,
 }
 
 fn seconds<S: serde::Serializer>(d: &Duration, s: S) -> Result<S::Ok, S::Error> {
@@ -74,6 +80,7 @@ impl Default for Settings {
             max_connections: 256,
             header_timeout: Duration::from_secs(10),
             stream_idle_timeout: Duration::from_secs(60),
+            max_upload_bytes: 256 * 1024 * 1024,
         }
     }
 }
@@ -95,6 +102,9 @@ pub struct App {
     pub cameras: cameras::Cameras,
     /// The async runtime, for the cameras' threads to hand results to.
     pub runtime: tokio::runtime::Handle,
+    /// Where uploaded videos are kept while their cameras play them; removed at shutdown.
+    pub uploads_dir: std::path::PathBuf,
+    pub uploads_made: AtomicU64,
 }
 
 /// A started server: models loaded, workers waiting for frames.
@@ -132,6 +142,8 @@ impl Server {
             cameras: cameras::Cameras::default(),
             runtime: tokio::runtime::Handle::try_current()
                 .map_err(|e| ServerError::Io { context: "the server starts inside a Tokio runtime".into(), source: std::io::Error::other(e) })?,
+            uploads_dir: std::env::temp_dir().join(format!("darf-server-uploads-{}", std::process::id())),
+            uploads_made: AtomicU64::new(0),
         });
         Ok(Server { app, workers })
     }
@@ -158,6 +170,11 @@ impl Server {
         // Cameras stop reading; what they queued is still answered.
         let cameras_app = Arc::clone(&app);
         let _ = tokio::task::spawn_blocking(move || cameras_app.cameras.stop_all()).await;
+        if let Err(e) = std::fs::remove_dir(&app.uploads_dir) {
+            if e.kind() != std::io::ErrorKind::NotFound {
+                tracing::warn!("cannot remove the upload folder {}: {e}", app.uploads_dir.display());
+            }
+        }
         app.scheduler.close();
         // Joining blocks: keep it off the runtime's threads.
         let _ = tokio::task::spawn_blocking(move || workers.join()).await;

@@ -66,6 +66,10 @@ pub struct ServerArgs {
     #[arg(long, value_name = "SECONDS", default_value_t = 60, value_parser = clap::value_parser!(u64).range(1..))]
     pub stream_idle_timeout: u64,
 
+    /// Largest video `POST /v1/uploads` takes (the viewer's upload), in bytes.
+    #[arg(long, value_name = "BYTES", default_value_t = 256 * 1024 * 1024)]
+    pub max_upload_bytes: u64,
+
     /// A TOML file of cameras to pull from the start: `[[camera]]` tables with `id`, `uri` and
     /// optionally `loop` (as `POST /v1/cameras` takes them).
     #[arg(long, value_name = "FILE")]
@@ -91,6 +95,7 @@ impl ServerArgs {
             max_connections: self.max_connections.map_or_else(default_max_connections, |n| n as usize),
             header_timeout: Duration::from_secs(self.header_timeout),
             stream_idle_timeout: Duration::from_secs(self.stream_idle_timeout),
+            max_upload_bytes: self.max_upload_bytes,
         })
     }
 }

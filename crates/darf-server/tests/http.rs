@@ -200,11 +200,12 @@ async fn token_guards_every_v1_route() {
 fn openapi_describes_every_route_and_error_code() {
     let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("openapi.yaml");
     let text = std::fs::read_to_string(&path).expect("openapi.yaml");
-    for route in ["/v1/detect", "/v1/stream", "/v1/config", "/v1/cameras", "/v1/cameras/{id}", "/v1/cameras/{id}/results", "/healthz", "/readyz", "/metrics"] {
+    for route in ["/v1/detect", "/v1/stream", "/v1/config", "/v1/cameras", "/v1/cameras/{id}", "/v1/cameras/{id}/results", "/v1/cameras/{id}/live", "/v1/uploads", "/", "/healthz", "/readyz", "/metrics"] {
         assert!(text.lines().any(|l| l == format!("  {route}:")), "{route} missing from openapi.yaml");
     }
     let server_source =
-        [include_str!("../src/http.rs"), include_str!("../src/stream.rs"), include_str!("../src/error.rs"), include_str!("../src/cameras.rs")].concat();
+        [include_str!("../src/http.rs"), include_str!("../src/stream.rs"), include_str!("../src/error.rs"), include_str!("../src/cameras.rs"), include_str!("../src/live.rs"), include_str!("../src/uploads.rs")]
+            .concat();
     let codes = text.lines().skip_while(|l| !l.trim_start().starts_with("enum: [bad_request")).take(2).collect::<String>();
     for code in [
         "bad_request", "bad_image", "image_too_large", "payload_too_large", "unsupported_media_type", "unauthorized", "timeout",
