@@ -52,6 +52,8 @@ components:
         id: { type: string, pattern: "^[A-Za-z0-9_-]{1,64}$" }
         uri: { type: string, description: "A video file's path on the server, or an rtsp://, http:// or https:// URL." }
         loop: { type: boolean, default: false, description: A file starts over when it ends. }
+        jsonl: { type: string, description: "Also write each result as a JSON line to this file on the server (400 at registration when it cannot be created)." }
+        mcap: { type: string, description: "Also record each frame and result to this Foxglove MCAP file on the server; complete once the camera is removed or finished." }
     CameraStatus:
       type: object
       required: [id, uri, loop, state, frames, errors, dropped, fps, reconnects]

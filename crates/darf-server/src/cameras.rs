@@ -27,6 +27,8 @@ use tokio::sync::{broadcast, mpsc, oneshot, watch};
 
 use crate::error::{ApiError, FrameError};
 use crate::live::LiveFrame;
+use crate::recording::{RecordTo, Recording};
+use darf_core::sink::FailedFrame;
 use crate::metrics::Queued;
 use crate::workers::{Job, JobFrame};
 use crate::App;
@@ -50,6 +52,12 @@ pub struct CameraSpec {
     /// A file starts over when it ends (for demos and tests).
     #[serde(default, rename = "loop")]
     pub looped: bool,
+    /// Also write each result as a JSON line to this file on the server.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub jsonl: Option<PathBuf>,
+    /// Also record each frame and result to this Foxglove MCAP file on the server.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub mcap: Option<PathBuf>,
 }
 
 impl CameraSpec {
@@ -205,10 +213,18 @@ impl Cameras {
             thread: Mutex::new(None),
             owned_file: owned_file.clone(),
         });
+        let record_to = RecordTo { jsonl: spec.jsonl.clone(), mcap: spec.mcap.clone(), ttc_warning_s: app.config.tracker.ttc_warning_s };
+        let recording = match Recording::start(&spec.id, &record_to) {
+            Ok(recording) => recording,
+            Err(e) => {
+                remove_file(&owned_file);
+                return Err(ApiError::bad_request(format!("camera {:?}: cannot record: {e}", spec.id)));
+            }
+        };
         let (thread_app, thread_camera) = (Arc::clone(app), Arc::clone(&camera));
         let handle = std::thread::Builder::new()
             .name(format!("camera-{}", spec.id))
-            .spawn(move || pull(thread_app, thread_camera, spec))
+            .spawn(move || pull(thread_app, thread_camera, spec, recording))
             .map_err(|e| {
                 remove_file(&owned_file);
                 ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, "internal", format!("cannot start the camera's thread: {e}"))
@@ -248,19 +264,19 @@ impl Cameras {
 }
 
 /// The camera's thread: open, read, hand frames over, reopen, until stopped.
-fn pull(app: Arc<App>, camera: Arc<Camera>, spec: CameraSpec) {
+fn pull(app: Arc<App>, camera: Arc<Camera>, spec: CameraSpec, mut recording: Option<Recording>) {
     let source = app.scheduler.register();
     let schedule = Arc::new(Mutex::new(darf_core::schedule::Scheduler::new(&app.config.schedule, &app.config.tracker)));
     let name = format!("camera-{}", spec.id);
     // Results come back in order on a task of the runtime, which publishes them at once.
-    type Reply = (Arc<RgbImage>, oneshot::Receiver<Result<darf_core::FrameResult, FrameError>>);
+    type Reply = (u64, Arc<RgbImage>, oneshot::Receiver<Result<darf_core::FrameResult, FrameError>>);
     let (replies, mut in_order) = mpsc::unbounded_channel::<Reply>();
     let publisher = {
         let camera = Arc::clone(&camera);
         let id = spec.id.clone();
         app.runtime.spawn(async move {
             let mut recent: std::collections::VecDeque<Instant> = std::collections::VecDeque::new();
-            while let Some((picture, reply)) = in_order.recv().await {
+            while let Some((index, picture, reply)) = in_order.recv().await {
                 let mut shown = None;
                 let message = match reply.await {
                     Ok(Ok(result)) => {
@@ -277,12 +293,18 @@ fn pull(app: Arc<App>, camera: Arc<Camera>, spec: CameraSpec) {
                             s.fps = fps;
                             s.timings_ms = Some(timings);
                         });
+                        if let Some(recording) = &mut recording {
+                            recording.frame(Arc::clone(&picture), &result);
+                        }
                         shown = Some(picture);
                         serde_json::json!({ "type": "result", "camera_id": id, "result": result })
                     }
                     Ok(Err(e)) => {
                         camera.update(|s| s.errors += 1);
                         let body = e.body();
+                        if let Some(recording) = &mut recording {
+                            recording.failed(FailedFrame { index, timestamp_ms: None, source: id.clone(), error: body.detail.clone() });
+                        }
                         serde_json::json!({ "type": "error", "camera_id": id, "error": body.error, "detail": body.detail })
                     }
                     // Replaced by a newer frame while it waited: counted when it was dropped.
@@ -293,6 +315,9 @@ fn pull(app: Arc<App>, camera: Arc<Camera>, spec: CameraSpec) {
                     camera.live.send_replace(Some(Arc::new(LiveFrame::new(picture, Arc::clone(&message)))));
                 }
                 let _ = camera.results.send(message);
+            }
+            if let Some(recording) = recording {
+                let _ = tokio::task::spawn_blocking(move || recording.finish()).await;
             }
         })
     };
@@ -305,6 +330,7 @@ fn pull(app: Arc<App>, camera: Arc<Camera>, spec: CameraSpec) {
     let every_frame = camera.owned_file.is_some();
     // The video clock where the current play started, and the latest frame's time on it.
     let (mut clock_base, mut clock) = (0.0f64, 0.0f64);
+    let mut finished = false;
     // An upload plays for whoever sent it: it starts once someone watches, or after a while.
     if every_frame {
         let deadline = Instant::now() + UPLOAD_WAITS_FOR_VIEWER;
@@ -373,12 +399,13 @@ fn pull(app: Arc<App>, camera: Arc<Camera>, spec: CameraSpec) {
                 queued: Queued::new(&app.metrics.queue_depth),
                 enqueued_at: Instant::now(),
             };
+            let frame_index = index;
             index += 1;
             if every_frame {
                 if submit_waiting(&app, source.id, job, &camera.stop).is_err() {
                     break;
                 }
-                let _ = replies.send((picture, result));
+                let _ = replies.send((frame_index, picture, result));
                 continue;
             }
             match app.scheduler.submit_replacing(source.id, job, 1) {
@@ -392,7 +419,7 @@ fn pull(app: Arc<App>, camera: Arc<Camera>, spec: CameraSpec) {
                     break;
                 }
             }
-            let _ = replies.send((picture, result));
+            let _ = replies.send((frame_index, picture, result));
         }
         if stopped() {
             break;
@@ -411,7 +438,7 @@ fn pull(app: Arc<App>, camera: Arc<Camera>, spec: CameraSpec) {
             }
             None if spec.is_file() && spec.looped => {}
             None if spec.is_file() => {
-                camera.update(|s| s.state = CameraState::Finished);
+                finished = true;
                 break;
             }
             // A stream that ended is reopened.
@@ -430,6 +457,10 @@ fn pull(app: Arc<App>, camera: Arc<Camera>, spec: CameraSpec) {
     // kept until then, as giving it up drops the frames still waiting.
     let _ = app.runtime.block_on(publisher);
     drop(source);
+    // Finished once its last result is out (and recorded).
+    if finished {
+        camera.update(|s| s.state = CameraState::Finished);
+    }
 }
 
 /// Hands `job` over, waiting while the camera's queue is full; an error once the workers

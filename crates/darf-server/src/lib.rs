@@ -16,6 +16,7 @@ pub mod listen;
 pub mod live;
 pub mod metrics;
 pub mod options;
+pub mod recording;
 pub mod stream;
 pub mod uploads;
 pub mod viewer;

@@ -39,10 +39,8 @@ impl LiveFrame {
     fn jpeg(&self) -> Result<Bytes, String> {
         self.jpeg
             .get_or_init(|| {
-                let mut out = Vec::new();
-                image::codecs::jpeg::JpegEncoder::new_with_quality(&mut out, JPEG_QUALITY)
-                    .encode_image(self.picture.as_ref())
-                    .map(|()| Bytes::from(out))
+                darf_core::sink::encode_jpeg(&self.picture, JPEG_QUALITY)
+                    .map(Bytes::from)
                     .map_err(|e| format!("cannot encode the picture as JPEG: {e}"))
             })
             .clone()

@@ -75,7 +75,7 @@ async fn receive(
         Some(id) => id,
         None => (number..).map(|n| format!("upload-{n}")).find(|id| app.cameras.get(id).is_none()).unwrap_or_default(),
     };
-    let spec = CameraSpec { id, uri: "upload".into(), looped: query.looped.unwrap_or(false) };
+    let spec = CameraSpec { id, uri: "upload".into(), looped: query.looped.unwrap_or(false), jsonl: None, mcap: None };
     spec.check().map_err(ApiError::bad_request)?;
     tokio::fs::create_dir_all(&app.uploads_dir)
         .await

@@ -254,3 +254,39 @@ async fn an_uploaded_video_plays_every_frame_to_its_viewer_and_is_deleted_with_i
     let script = client.get(server.url("/viewer/draw.js")).send().await.unwrap();
     assert!(script.headers()["content-type"].to_str().unwrap().starts_with("text/javascript"));
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_camera_records_its_results_to_jsonl_and_mcap() {
+    let server = Server::start(&[]);
+    let dir = tempfile::tempdir().unwrap();
+    let (jsonl, mcap) = (dir.path().join("demo.jsonl"), dir.path().join("demo.mcap"));
+    let clip = shared().join("data/video/test_video.mp4");
+    let client = reqwest::Client::new();
+    let r = client
+        .post(server.url("/v1/cameras"))
+        .json(&json!({"id": "rec", "uri": clip, "jsonl": dir.path().join("no/such/dir/x.jsonl")}))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 400, "a file that cannot be created is refused at registration");
+    let body: Value = r.json().await.unwrap();
+    assert!(body["detail"].as_str().unwrap().contains("x.jsonl"), "{body}");
+
+    let r = client.post(server.url("/v1/cameras")).json(&json!({"id": "rec", "uri": clip, "jsonl": jsonl, "mcap": mcap})).send().await.unwrap();
+    assert_eq!(r.status(), 201);
+    let status = wait_for(&server, "rec", Duration::from_secs(120), "finished", |s| s["state"] == "finished").await;
+    let r = client.delete(server.url("/v1/cameras/rec")).send().await.unwrap();
+    assert_eq!(r.status(), 204);
+
+    // Once removed, the files are complete: one valid line per result, and a closed MCAP file.
+    let validator = schema();
+    let lines: Vec<Value> = std::fs::read_to_string(&jsonl).unwrap().lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    assert_eq!(lines.len() as u64, status["frames"].as_u64().unwrap(), "{status}");
+    assert!(lines.len() >= 5, "{status}");
+    assert!(lines.iter().all(|l| validator.is_valid(l) && l["source"] == "camera-rec"), "{:?}", lines.first());
+    assert!(lines.windows(2).all(|w| w[0]["frame"].as_u64() < w[1]["frame"].as_u64()));
+    let recorded = std::fs::read(&mcap).unwrap();
+    let magic = b"\x89MCAP0\r\n";
+    assert!(recorded.starts_with(magic) && recorded.ends_with(magic), "{} bytes, not a finished MCAP file", recorded.len());
+    assert!(recorded.len() > 20_000 * lines.len(), "a picture per frame: {} bytes for {} frames", recorded.len(), lines.len());
+}

@@ -46,7 +46,7 @@ pub trait FrameSink {
 }
 
 /// JPEG bytes of an image.
-pub(crate) fn encode_jpeg(image: &RgbImage, quality: u8) -> std::result::Result<Vec<u8>, image::ImageError> {
+pub fn encode_jpeg(image: &RgbImage, quality: u8) -> std::result::Result<Vec<u8>, image::ImageError> {
     let mut bytes = Vec::with_capacity(image.as_raw().len() / 8);
     image::codecs::jpeg::JpegEncoder::new_with_quality(&mut bytes, quality).encode_image(image)?;
     Ok(bytes)
