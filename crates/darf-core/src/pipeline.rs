@@ -357,7 +357,14 @@ impl Pipeline {
     /// Loads the depth net and the detector named in `config`.
     pub fn new(config: &Config) -> Result<Self> {
         config.validate()?;
-        let depth = config.depth.preset.load_sized(&config.depth_model_path(), &config.runtime.for_depth(), config.depth.input_size)?;
+        let depth_path = config.depth_model_path();
+        if crate::runtime::int8_saturates() && depth_path.file_name().is_some_and(|n| n.to_string_lossy().contains("int8")) {
+            tracing::warn!(
+                "{}: this CPU has no VNNI, so ONNX Runtime's int8 kernels may saturate and the depth net's metres drift; its fp32 copy is the default here",
+                depth_path.display()
+            );
+        }
+        let depth = config.depth.preset.load_sized(&depth_path, &config.runtime.for_depth(), config.depth.input_size)?;
         let detector = detect::load(&config.detector_model_path(), config.detector.format, &config.runtime.for_detector())?;
         Pipeline::from_parts(config, depth, detector)
     }

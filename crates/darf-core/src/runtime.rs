@@ -17,6 +17,22 @@ use crate::error::{Error, Result};
 /// The ONNX Runtime release whose API level `ort` is built against.
 pub const ORT_VERSION: &str = "1.31.1";
 
+/// Whether this CPU's int8 matrix kernels sum u8×s8 products in 16 bits: x86-64 without VNNI
+/// (`vpmaddubsw`), where ONNX Runtime's kernels saturate on models quantized without
+/// `reduce_range`, as its quantization guide warns. The shipped int8 depth net then loses
+/// accuracy (on the shared KITTI frames, depth-metric median 8.9 % against 6.6 % for fp32 on
+/// such a CPU; 6.1 % with VNNI), so it is not the default there.
+pub fn int8_saturates() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        !(std::arch::is_x86_feature_detected!("avx512vnni") || std::arch::is_x86_feature_detected!("avxvnni"))
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
 /// Where the setup script puts the library, relative to the project root.
 const LOCAL_LIB_DIR: &str = ".darf/onnxruntime";
 

@@ -146,12 +146,15 @@ impl DepthPreset {
         }
     }
 
-    /// The file this preset's model is looked for under in the models directory.
+    /// The file this preset's model is looked for under in the models directory. RT-MonoDepth-S
+    /// is its int8 copy where this CPU runs int8 without saturating, else its fp32 one (see
+    /// [`crate::runtime::int8_saturates`]).
     pub fn default_file(&self) -> &'static str {
         match self {
             DepthPreset::MidasSmall => "midas_v21_small_256.onnx",
             DepthPreset::DptHybrid => "dpt_hybrid_384.onnx",
             DepthPreset::DptLarge => "dpt_large_384.onnx",
+            DepthPreset::Rtmonodepth if crate::runtime::int8_saturates() => "rtmonodepth_s_dyn.onnx",
             DepthPreset::Rtmonodepth => "rtmonodepth_s_dyn_int8.onnx",
             DepthPreset::Pydnet => "pydnet_mobile_kitti_192x640.onnx",
         }
