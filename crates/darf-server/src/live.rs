@@ -108,6 +108,7 @@ pub async fn live(
         tracker.track_future(async move {
             // The frame already there is shown at once.
             frames.mark_changed();
+            let mut view_of: Option<(u32, String)> = None;
             loop {
                 tokio::select! {
                     _ = shutdown.cancelled() => break,
@@ -132,7 +133,12 @@ pub async fn live(
                     }
                     Err(_) => break,
                 };
-                let text = format!("{{\"type\":\"frame\",\"view\":{},\"frame\":{}}}", view(&app, width), frame.message);
+                // The camera (a calibration file, maybe) is read once per frame size, not per frame.
+                if view_of.as_ref().is_none_or(|(w, _)| *w != width) {
+                    view_of = Some((width, view(&app, width).to_string()));
+                }
+                let view_text = view_of.as_ref().map_or("null", |(_, v)| v.as_str());
+                let text = format!("{{\"type\":\"frame\",\"view\":{view_text},\"frame\":{}}}", frame.message);
                 let send = async {
                     socket.send(Message::Text(text.into())).await?;
                     socket.send(Message::Binary(jpeg)).await
