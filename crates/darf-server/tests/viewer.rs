@@ -141,6 +141,8 @@ async fn the_viewer_shows_a_camera_an_uploaded_image_and_an_uploaded_video() {
     assert!(frames_drawn(&later) > frames_drawn(&first));
     let state = client.execute(&format!("return {tile}.dataset.state"), vec![]).await.unwrap();
     assert_eq!(state, json!("running"), "the tile shows the camera's state");
+    let empty_hidden = client.execute("return document.querySelector('#empty').hidden", vec![]).await.unwrap();
+    assert_eq!(empty_hidden, json!(true), "the 'no cameras yet' line is gone once there is a tile");
 
     // A frame with objects: every box is drawn in its class's colour (or the warning's) on the
     // canvas, the bird's-eye view has one mark per ranged object and one per tracked id, and no

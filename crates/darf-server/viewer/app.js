@@ -43,7 +43,8 @@ function say(message, isError = false) {
 // with the server's own (uploaded images): the configured camera, else the field of view.
 function viewFor(width) {
   const camera = state.config && state.config.pipeline && state.config.pipeline.camera;
-  const ttc_warning_s = state.config ? state.config.pipeline.tracker.ttc_warning_s : 2.5;
+  // darf-core's default where the configuration could not be read.
+  const ttc_warning_s = state.config ? state.config.pipeline.tracker.ttc_warning_s : 3.0;
   if (camera && camera.mode === "given" && camera.fx && camera.cx) {
     return { fx: camera.fx, cx: camera.cx, fx_source: "configured", ttc_warning_s };
   }
@@ -181,7 +182,7 @@ async function refresh() {
     state.tiles.get(status.id).update(status);
   }
   for (const [id, tile] of state.tiles) if (!seen.has(id)) tile.close();
-  $("#empty").hidden = cameras.length > 0 || $("#tiles").children.length > 0;
+  $("#empty").hidden = document.querySelectorAll("#tiles .tile").length > 0;
 }
 
 async function addCamera(event) {
