@@ -38,18 +38,43 @@ pub async fn upload(
     headers: HeaderMap,
     body: Body,
 ) -> Response {
-    match receive(&app, query, &headers, body).await {
+    let admitted = match admit(&app, query, &headers) {
+        Ok(admitted) => admitted,
+        Err(e) => {
+            // Read what the client is still sending (bounded), so it gets to read the refusal.
+            let declared = headers.get(header::CONTENT_LENGTH).and_then(|v| v.to_str().ok()).and_then(|v| v.parse::<u64>().ok());
+            let waits = headers.get(header::EXPECT).is_some_and(|v| v.as_bytes().eq_ignore_ascii_case(b"100-continue"));
+            let most = app.settings.max_upload_bytes.saturating_mul(4);
+            if !waits && declared.is_none_or(|n| n <= most) {
+                let _ = tokio::time::timeout(app.settings.io_timeout, discard(body.into_data_stream(), most)).await;
+            }
+            return e.into_response();
+        }
+    };
+    match receive(&app, admitted, body).await {
         Ok(status) => (StatusCode::CREATED, Json(status)).into_response(),
         Err(e) => e.into_response(),
     }
 }
 
-async fn receive(
-    app: &Arc<App>,
-    query: Result<Query<UploadQuery>, QueryRejection>,
-    headers: &HeaderMap,
-    body: Body,
-) -> Result<crate::cameras::CameraStatus, ApiError> {
+/// Reads and drops up to `most` bytes of a body.
+async fn discard(mut stream: axum::body::BodyDataStream, most: u64) {
+    let mut total = 0u64;
+    while let Some(Ok(chunk)) = stream.next().await {
+        total += chunk.len() as u64;
+        if total > most {
+            break;
+        }
+    }
+}
+
+/// What the headers and query let in: the camera to be, and the upload's number.
+struct Admitted {
+    spec: CameraSpec,
+    number: u64,
+}
+
+fn admit(app: &App, query: Result<Query<UploadQuery>, QueryRejection>, headers: &HeaderMap) -> Result<Admitted, ApiError> {
     let query = query.map(|Query(q)| q).map_err(|e| ApiError::bad_request(format!("bad query string: {}", e.body_text())))?;
     let essence = headers
         .get(header::CONTENT_TYPE)
@@ -77,6 +102,12 @@ async fn receive(
     };
     let spec = CameraSpec { id, uri: "upload".into(), looped: query.looped.unwrap_or(false), jsonl: None, mcap: None };
     spec.check().map_err(ApiError::bad_request)?;
+    Ok(Admitted { spec, number })
+}
+
+async fn receive(app: &Arc<App>, admitted: Admitted, body: Body) -> Result<crate::cameras::CameraStatus, ApiError> {
+    let Admitted { spec, number } = admitted;
+    let limit = app.settings.max_upload_bytes;
     tokio::fs::create_dir_all(&app.uploads_dir)
         .await
         .map_err(|e| internal(format!("cannot create the upload folder {}: {e}", app.uploads_dir.display())))?;
@@ -119,6 +150,8 @@ async fn write(app: &App, body: Body, path: &std::path::Path, limit: u64) -> Res
         };
         total += chunk.len() as u64;
         if total > limit {
+            // Read on (bounded) so the client gets to read the 413.
+            let _ = tokio::time::timeout(app.settings.io_timeout, discard(stream, limit.saturating_mul(4))).await;
             return Err(too_large(limit));
         }
         file.write_all(&chunk).await.map_err(|e| internal(format!("cannot write {}: {e}", path.display())))?;
