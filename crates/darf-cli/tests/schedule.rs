@@ -220,11 +220,19 @@ fn depth_beside_the_frames_comes_in_a_frame_later_and_keeps_every_frame() {
     let camera = &frames.last().unwrap()["ranging"]["camera"];
     assert_eq!(camera["converged"], true, "{camera}");
 
-    // The maps range the tracks: confirmed detections have distances from early on.
-    let tracked: Vec<&Value> = frames[10..]
+    // The maps range the tracks: a confirmed detection has a distance once a map has come in
+    // since its track began. Maps come at most 5 frames late (above), and how late depends on
+    // how busy the machine is, so tracks are counted from their sixth frame on.
+    let mut first_seen = std::collections::HashMap::new();
+    let tracked: Vec<&Value> = frames
         .iter()
-        .flat_map(|f| f["detections"].as_array().unwrap())
-        .filter(|d| d["track_id"].is_u64() && d["predicted"] == false)
+        .flat_map(|f| f["detections"].as_array().unwrap().iter().map(move |d| (f["frame"].as_u64().unwrap(), d)))
+        .filter(|(i, d)| {
+            let Some(id) = d["track_id"].as_u64() else { return false };
+            let since = *first_seen.entry(id).or_insert(*i);
+            d["predicted"] == false && i - since > 5
+        })
+        .map(|(_, d)| d)
         .collect();
     let ranged = tracked.iter().filter(|d| d["distance_m"].is_f64()).count();
     assert!(ranged * 10 >= tracked.len() * 9, "{ranged} of {} tracked detections with a distance", tracked.len());
