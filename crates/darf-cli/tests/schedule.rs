@@ -209,7 +209,11 @@ fn depth_beside_the_frames_comes_in_a_frame_later_and_keeps_every_frame() {
         .map(|f| (f["frame"].as_u64().unwrap(), f["ran"]["depth_frame"].as_u64().expect("a map of an earlier frame")))
         .collect();
     assert_eq!(arrivals[0].1, 0, "{arrivals:?}");
-    assert!(arrivals.iter().all(|(j, k)| k < j && j - k <= 5), "{arrivals:?}");
+    // One picture is out at a time: each map comes in before the next picture is sent off
+    // (how many frames late depends on how busy the machine is).
+    assert!(arrivals.iter().all(|(j, k)| k < j), "{arrivals:?}");
+    assert!(arrivals.windows(2).all(|w| w[0].0 <= w[1].1), "{arrivals:?}");
+    let lag = arrivals.iter().map(|(j, k)| j - k).max().unwrap_or(0);
     let next = arrivals.iter().filter(|(j, k)| j - k == 1).count();
     eprintln!("{next} of {} maps came in on the next frame", arrivals.len());
     // As many passes as inline, to within the early ones.
@@ -221,8 +225,7 @@ fn depth_beside_the_frames_comes_in_a_frame_later_and_keeps_every_frame() {
     assert_eq!(camera["converged"], true, "{camera}");
 
     // The maps range the tracks: a confirmed detection has a distance once a map has come in
-    // since its track began. Maps come at most 5 frames late (above), and how late depends on
-    // how busy the machine is, so tracks are counted from their sixth frame on.
+    // since its track began, so tracks are counted from the frame after the longest lag on.
     let mut first_seen = std::collections::HashMap::new();
     let tracked: Vec<&Value> = frames
         .iter()
@@ -230,7 +233,7 @@ fn depth_beside_the_frames_comes_in_a_frame_later_and_keeps_every_frame() {
         .filter(|(i, d)| {
             let Some(id) = d["track_id"].as_u64() else { return false };
             let since = *first_seen.entry(id).or_insert(*i);
-            d["predicted"] == false && i - since > 5
+            d["predicted"] == false && i - since > lag
         })
         .map(|(_, d)| d)
         .collect();
