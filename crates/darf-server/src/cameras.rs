@@ -558,6 +558,6 @@ pub async fn results(State(app): State<Arc<App>>, Path(id): Path<String>, ws: Re
     })
 }
 
-fn no_camera(id: &str) -> ApiError {
+pub(crate) fn no_camera(id: &str) -> ApiError {
     ApiError::new(StatusCode::NOT_FOUND, "not_found", format!("no camera {id:?}"))
 }

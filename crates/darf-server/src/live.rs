@@ -84,9 +84,7 @@ pub async fn live(
     query: Result<Query<LiveQuery>, axum::extract::rejection::QueryRejection>,
     ws: Result<WebSocketUpgrade, WebSocketUpgradeRejection>,
 ) -> Response {
-    let Some(camera) = app.cameras.get(&id) else {
-        return ApiError::new(axum::http::StatusCode::NOT_FOUND, "not_found", format!("no camera {id:?}")).into_response();
-    };
+    let Some(camera) = app.cameras.get(&id) else { return crate::cameras::no_camera(&id).into_response() };
     let query = match query {
         Ok(Query(q)) => q,
         Err(e) => return ApiError::bad_request(format!("bad query string: {}", e.body_text())).into_response(),

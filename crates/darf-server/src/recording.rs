@@ -67,13 +67,18 @@ impl Recording {
                 };
                 let _ = opened.send(Ok(()));
                 for item in queue {
+                    // One output per frame, whatever the number of sinks.
+                    let frame = match item {
+                        Item::Frame(picture, result) => {
+                            let roi = Roi { boxes: Vec::new(), mask: Vec::new(), width: result.width, height: result.height, fraction: result.roi.fraction };
+                            Ok((picture, FrameOutput { result: *result, depth: None, roi }))
+                        }
+                        Item::Failed(failed) => Err(failed),
+                    };
                     for sink in &mut sinks {
-                        let written = match &item {
-                            Item::Frame(picture, result) => {
-                                let roi = Roi { boxes: Vec::new(), mask: Vec::new(), width: result.width, height: result.height, fraction: result.roi.fraction };
-                                sink.write(picture, &FrameOutput { result: (**result).clone(), depth: None, roi })
-                            }
-                            Item::Failed(failed) => sink.write_failed(failed),
+                        let written = match &frame {
+                            Ok((picture, output)) => sink.write(picture, output),
+                            Err(failed) => sink.write_failed(failed),
                         };
                         if let Err(e) = written {
                             tracing::warn!(camera = %id, "recording: {e}");
