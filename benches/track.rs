@@ -39,6 +39,7 @@ fn scene(objects: usize) -> Vec<Vec<TrackInput>> {
                         centre_offset_m: 0.0,
                         cut: Default::default(),
                         horizon: None,
+                        prior: None,
                     }
                 })
                 .collect()

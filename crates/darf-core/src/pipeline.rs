@@ -218,7 +218,10 @@ impl DetectStage {
                     }
                 }
                 let pricing = CropPricing::new(self.detector.input_shape(), frame.width(), frame.height(), imgsz);
-                let plan = schedule.plan_detect(t, &pricing);
+                // Before self-calibration is sure of the camera, its focal length serves.
+                let fy = self.camera_estimate().map(|e| e.fy);
+                let size = self.ranger.size_ranging(fy, self.detector.class_names());
+                let plan = schedule.plan_detect(t, &pricing, size);
                 (plan, schedule.depth().cloned())
             }
             None => (DetectPlan::Darf, fresh.clone()),

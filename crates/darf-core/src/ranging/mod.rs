@@ -11,6 +11,7 @@ pub mod focal;
 mod model;
 pub mod roadscale;
 pub mod selfcal;
+pub mod size;
 
 use crate::depth::{DepthKind, DepthMap};
 use crate::error::{Error, Result};
@@ -309,6 +310,13 @@ impl Ranger {
         self.camera.as_ref()
     }
 
+    /// Size ranging of `class_names` with the camera's focal length, else `fallback_fy`; `None`
+    /// without either.
+    pub fn size_ranging(&self, fallback_fy: Option<f64>, class_names: &[String]) -> Option<size::SizeRanging> {
+        let fy = self.camera.as_ref().map(|c| c.fy).or(fallback_fy)?;
+        Some(size::SizeRanging::new(fy, &self.class_heights, class_names))
+    }
+
     /// Changes the camera (per-frame calibration, as KITTI has), resolving `auto` again.
     pub fn set_camera(&mut self, camera: Option<Camera>) -> Result<()> {
         self.method = Ranger::resolve(self.requested, camera.is_some(), self.kind)?;
@@ -415,9 +423,8 @@ impl Ranger {
                 object_statistic(depth, bbox, self.statistic, |v| fit.metres(depth.kind, v))?
             }
             RangingMethod::Size => {
-                let cut = bbox.y1 <= 1.0 || bbox.y2 >= depth.height as f32 - 1.0;
-                let prior = self.class_heights.get(class).filter(|_| !cut && bbox.height() >= 2.0)?;
-                (self.camera.as_ref()?.fy * prior.height_m / f64::from(bbox.height())) as f32
+                let prior = self.class_heights.get(class)?;
+                size::distance_m(self.camera.as_ref()?.fy, prior.height_m, bbox, depth.height)?
             }
             RangingMethod::GroundPlane => {
                 // A box cut by the frame's bottom edge does not show where the object meets the road.

@@ -43,6 +43,7 @@ use serde::{Deserialize, Serialize};
 pub use change::ChangeDetector;
 
 use crate::ranging::camera::Camera;
+use crate::ranging::size::SizeRanging;
 use crate::darf::regions::merge_by_cost;
 use crate::darf::Roi;
 use crate::depth::DepthMap;
@@ -260,6 +261,8 @@ pub struct Scheduler {
     /// The time of the last frame finished, s.
     last_t: Option<f64>,
     counts: ScheduleCounts,
+    /// Ranges tracks without a distance by their class's size ([`Self::plan_detect`]).
+    size: Option<SizeRanging>,
 }
 
 /// What a frame saw, for ranging against its depth map when that comes in later.
@@ -305,6 +308,7 @@ impl Scheduler {
             late: None,
             last_t: None,
             counts: ScheduleCounts::default(),
+            size: None,
         }
     }
 
@@ -412,8 +416,11 @@ impl Scheduler {
         self.depth = Some(depth);
     }
 
-    /// Second step: where the detector looks; `pricing` weighs crops against a full-frame pass.
-    pub fn plan_detect(&mut self, t: f64, pricing: &CropPricing) -> DetectPlan {
+    /// Second step: where the detector looks; `pricing` weighs crops against a full-frame pass,
+    /// and `size` ranges the tracks that have no distance yet, so that a new object far away
+    /// is not watched as if it were near.
+    pub fn plan_detect(&mut self, t: f64, pricing: &CropPricing, size: Option<SizeRanging>) -> DetectPlan {
+        self.size = size;
         let plan = self.plan(t, pricing);
         if plan == DetectPlan::Full {
             self.last_full_s = Some(t);
@@ -442,14 +449,16 @@ impl Scheduler {
         };
         let mut crops: Vec<Crop> = Vec::new();
         for p in self.tracker.predict(t) {
-            let near = p.distance_m.is_none_or(|z| z <= c.watch_range_m);
+            let near = self.near_bound(p.distance_m, p.class_id, &p.bbox, h).is_none_or(|z| z <= c.watch_range_m);
             let closing = p.ttc_s.is_some_and(|ttc| ttc <= c.watch_ttc_s);
-            if p.track_id.is_none() || near || closing {
+            if near || closing {
                 let pad = |side: f32| (c.crop_pad * side).max(c.crop_sigmas * p.sigma_px);
                 let b = p.bbox;
                 let (px, py) = (pad(b.width()), pad(b.height()));
                 let bbox = BBox::new(b.x1 - px, b.y1 - py, b.x2 + px, b.y2 + py).clamp(w as f32, h as f32);
-                crops.push(Crop { bbox, scale: scale_for(b.height()) });
+                // A tentative track is confirmed only by confident detections: full scale.
+                let scale = if p.track_id.is_none() { 1.0 } else { scale_for(b.height()) };
+                crops.push(Crop { bbox, scale });
             }
         }
         let frame_area = w as f32 * h as f32;
@@ -515,14 +524,25 @@ impl Scheduler {
             },
             class_names,
             camera,
+            self.size.as_ref(),
         );
         if self.config.mode == ScheduleMode::Adaptive {
-            self.wants_depth |= result.detections.iter().any(|d| d.track_id.is_some() && !d.predicted && d.distance_m.is_none());
+            let frame_h = result.height;
+            self.wants_depth |= result.detections.iter().any(|d| {
+                let near = || self.near_bound(None, d.class_id, &d.bbox, frame_h).is_none_or(|z| z <= self.config.watch_range_m);
+                d.track_id.is_some() && !d.predicted && d.distance_m.is_none() && near()
+            });
         }
         if let Some(late) = self.late.as_mut().filter(|l| l.t == t && l.sightings.is_none()) {
             let objects = result.detections.iter().filter(|d| !d.predicted).map(|d| (d.class.clone(), d.bbox)).collect();
             late.sightings = Some(Sightings { objects, tracks: self.tracker.sightings() });
         }
+    }
+
+    /// The nearest an object plausibly is: its track's `distance_m`, else the size method's
+    /// near bound for its box; `None` where neither is known (it may be near).
+    fn near_bound(&self, distance_m: Option<f32>, class_id: usize, bbox: &BBox, frame_h: u32) -> Option<f32> {
+        distance_m.or_else(|| self.size.as_ref()?.near_bound(class_id, bbox, frame_h))
     }
 
     /// Starts the stream afresh (ids go on, see [`Tracker::reset`]).

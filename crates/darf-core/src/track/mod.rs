@@ -48,6 +48,7 @@ mod range;
 use serde::{Deserialize, Serialize};
 
 use crate::ranging::camera::Camera;
+use crate::ranging::size::SizeRanging;
 use crate::error::{Error, Result};
 use crate::geometry::BBox;
 use crate::output::{FrameResult, RangedDetection};
@@ -226,6 +227,11 @@ pub struct TrackInput {
     /// contact then carries its distance where its scale cannot (see `Track::scaled_distance`).
     #[serde(default)]
     pub horizon: Option<Horizon>,
+    /// The distance the object's class size gives (`fy · H / h` plus the centre offset), m, and
+    /// its relative sigma: a new track's distance until a measured one comes in, so that an
+    /// object first seen between depth frames is ranged at once.
+    #[serde(default)]
+    pub prior: Option<(f32, f32)>,
 }
 
 /// The horizon's row above a box, for ranging by its ground contact.
@@ -366,6 +372,9 @@ struct Track {
     status: Status,
     kf: BoxFilter,
     range: Option<RangeFilter>,
+    /// `range` has only the class size's distances ([`TrackInput::prior`]): the first measured
+    /// one starts it afresh, since a size prior errs alike frame after frame.
+    range_prior: bool,
     /// Matched frames in a row.
     hits: u32,
     /// Missed frames in a row.
@@ -421,6 +430,7 @@ impl Track {
             status: Status::Tentative,
             kf: BoxFilter::new(&det.bbox)?,
             range: det.distance_m.and_then(|z| RangeFilter::new(z, config.range_sigma_rel)),
+            range_prior: false,
             hits: 1,
             misses: 0,
             since_update: 0.0,
@@ -433,6 +443,9 @@ impl Track {
         };
         let filtered = track.kf.bbox();
         track.add_size(det, filtered.height(), filtered.y2);
+        if track.range.is_none() {
+            track.take_prior(det);
+        }
         Some(track)
     }
 
@@ -491,6 +504,33 @@ impl Track {
         (z.is_finite() && z > 0.0).then_some((z, sigma))
     }
 
+    /// Ranges the track by the detection's class size while it has no measured distance.
+    fn take_prior(&mut self, det: &TrackInput) -> Option<f32> {
+        if !(self.range.is_none() || self.range_prior) || !self.sizes.is_empty() {
+            return None;
+        }
+        let (z, sigma) = det.prior.filter(|(z, s)| z.is_finite() && *z > 0.0 && s.is_finite() && *s > 0.0)?;
+        match &mut self.range {
+            Some(range) => range.update(z, sigma, 0.0),
+            None => {
+                self.range = RangeFilter::new(z, sigma);
+                self.range_prior = self.range.is_some();
+            }
+        }
+        Some(z)
+    }
+
+    /// A measured distance into the range filter, which starts afresh where it had only priors.
+    fn measure(&mut self, z: f32, sigma: f32, gate: f32) {
+        match &mut self.range {
+            Some(range) if !self.range_prior => range.update(z, sigma, gate),
+            _ => {
+                self.range = RangeFilter::new(z, sigma);
+                self.range_prior = false;
+            }
+        }
+    }
+
     fn predict(&mut self, dt: f64, config: &TrackerConfig) {
         self.kf.predict(dt, self.status == Status::Lost);
         if let Some(range) = &mut self.range {
@@ -499,6 +539,7 @@ impl Track {
         // A distance unmeasured this long is only a guess: forget it and start afresh.
         if self.range.as_ref().is_some_and(|r| r.since_update() > config.max_age_s) {
             self.range = None;
+            self.range_prior = false;
         }
         self.since_update += dt;
     }
@@ -513,19 +554,20 @@ impl Track {
             (Some(z), _) => Some((z, config.range_sigma_rel)),
             (None, scaled) => scaled,
         };
-        if let Some((z, sigma)) = reading {
-            match &mut self.range {
-                Some(range) => range.update(z, sigma, config.range_gate_sigma),
-                None => self.range = RangeFilter::new(z, sigma),
+        let prior = match reading {
+            Some((z, sigma)) => {
+                self.measure(z, sigma, config.range_gate_sigma);
+                None
             }
-        }
+            None => self.take_prior(det),
+        };
         if measured.is_some() {
             let filtered = self.kf.bbox();
             self.add_size(det, filtered.height(), filtered.y2);
         }
         self.last_box = det.bbox;
         self.last_horizon = det.horizon;
-        let scaled = scaled.map(|(z, _)| z);
+        let scaled = scaled.map(|(z, _)| z).or(prior);
         self.confidence = det.confidence;
         self.coasting = false;
         self.hits += 1;
@@ -802,8 +844,13 @@ impl Tracker {
         let config = &self.config;
         if let Some(track) = self.tracks.iter_mut().find(|t| t.key == sighting.key) {
             match &mut track.range {
-                Some(range) => range.update_ago(distance_m, config.range_sigma_rel, config.range_gate_sigma, ago),
-                None => track.range = RangeFilter::new(distance_m, config.range_sigma_rel),
+                Some(range) if !track.range_prior => {
+                    range.update_ago(distance_m, config.range_sigma_rel, config.range_gate_sigma, ago)
+                }
+                _ => {
+                    track.range = RangeFilter::new(distance_m, config.range_sigma_rel);
+                    track.range_prior = false;
+                }
             }
             let det = TrackInput {
                 bbox: sighting.bbox,
@@ -813,6 +860,7 @@ impl Tracker {
                 centre_offset_m,
                 cut,
                 horizon: sighting.horizon,
+                prior: None,
             };
             track.add_size(&det, sighting.height_px, sighting.bottom_y);
         }
@@ -822,14 +870,15 @@ impl Tracker {
     /// each detection keeps its per-frame distance as `distance_raw_m`, and a tracked one gets
     /// its id, the smoothed `distance_m`, closing speed and time to collision.
     pub fn track_result(&mut self, result: &mut FrameResult, fallback_s: f64) {
-        self.track_result_searched(result, fallback_s, |_| true, &[], None);
+        self.track_result_searched(result, fallback_s, |_| true, &[], None, None);
     }
 
     /// [`track_result`](Self::track_result) for a frame the detector saw only where `searched`
     /// says: a detection without a distance gets the one its track's scale change carries, and
     /// each confirmed track that was not looked for is appended from its prediction
     /// (`predicted: true`), its class named from `class_names`. With the `camera`, a box's
-    /// ground contact carries its distance where its scale cannot.
+    /// ground contact carries its distance where its scale cannot; with `size`, a new track is
+    /// ranged by its class's size until a measured distance comes in.
     pub fn track_result_searched(
         &mut self,
         result: &mut FrameResult,
@@ -837,6 +886,7 @@ impl Tracker {
         searched: impl Fn(&BBox) -> bool,
         class_names: &[String],
         camera: Option<&Camera>,
+        size: Option<&SizeRanging>,
     ) {
         let t = result.timestamp_ms.map_or(fallback_s, |ms| ms / 1e3);
         let pitch_sigma = f64::from(self.config.pitch_sigma_deg).to_radians();
@@ -854,6 +904,7 @@ impl Tracker {
                 centre_offset_m: d.centre_offset_m,
                 cut: Cut::of(&d.bbox, result.width, result.height),
                 horizon: horizon(&d.bbox),
+                prior: size.and_then(|size| size.prior(d.class_id, &d.class, &d.bbox, (result.width, result.height))),
             })
             .collect();
         let (infos, coasting) = self.update_searched(t, &inputs, searched);
@@ -940,6 +991,7 @@ mod tests {
             centre_offset_m: 0.0,
             cut: Cut::default(),
             horizon: None,
+            prior: None,
         }
     }
 
@@ -1000,6 +1052,30 @@ mod tests {
     }
 
     #[test]
+    fn a_size_prior_ranges_a_new_track_until_a_distance_is_measured() {
+        // Approaching at 4 m/s; the class's size says 10 % too far (a low box, a tall prior):
+        // the prior ranges the track from its first frame, and the first measured distance,
+        // on frame 10, replaces it rather than being averaged with its run of biased readings.
+        let mut tracker = Tracker::new(TrackerConfig::default());
+        for k in 0..20 {
+            let t = k as f64 / FPS;
+            let z = 30.0 - 4.0 * t as f32;
+            let det = TrackInput { prior: Some((1.1 * z, 0.1)), ..ahead(z, k == 10) };
+            let info = tracker.update(t, &[det])[0];
+            if k < 2 {
+                continue;
+            }
+            let got = info.expect("tracked").distance_m.expect("ranged from the first frame");
+            let want = if k < 10 { 1.1 * z } else { z };
+            assert!((got / want - 1.0).abs() < 0.03, "frame {k}: {got} vs {want}");
+        }
+        // A prior never outweighs a measured distance: with one behind it, the box's scale
+        // carries the track.
+        let tracker_range = tracker.tracks[0].range.as_ref().unwrap().distance() as f32;
+        assert!((tracker_range / (30.0 - 4.0 * 1.9) - 1.0).abs() < 0.02);
+    }
+
+    #[test]
     fn the_box_scale_carries_distances_between_depth_frames() {
         // Approaching at 4 m/s, ranged on every 8th frame only; at the end the frame's bottom
         // cuts the box (its height shrinks), so the width carries the distance instead.
@@ -1046,6 +1122,7 @@ mod tests {
                 centre_offset_m: 0.0,
                 cut: Cut { vertical: true, horizontal: true, bottom: false },
                 horizon: Some(horizon),
+                prior: None,
             };
             let info = tracker.update(t, &[det])[0];
             if k >= 3 && k % 8 != 0 {
