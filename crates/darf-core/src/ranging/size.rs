@@ -73,7 +73,7 @@ impl SizeRanging {
 /// or bottom edge cuts the box (its full height is not seen) or the box is under 2 px.
 pub fn distance_m(fy: f64, height_m: f64, bbox: &BBox, frame_height: u32) -> Option<f32> {
     let cut = bbox.y1 <= 1.0 || bbox.y2 >= frame_height as f32 - 1.0;
-    if cut || !(bbox.height() >= 2.0) || !(fy.is_finite() && fy > 0.0) {
+    if cut || bbox.height().is_nan() || bbox.height() < 2.0 || !fy.is_finite() || fy <= 0.0 {
         return None;
     }
     Some((fy * height_m / f64::from(bbox.height())) as f32)
