@@ -5,16 +5,19 @@
 //! where the detector looks ([`DetectPlan`]), and then tracks the frame's detections:
 //!
 //! - **Depth** every `depth_interval_ms`, and early (at least `early_depth_gap_ms` after the
-//!   last) when the picture jumps or a confirmed track has no distance yet (something new came
-//!   into view). Between depth frames a detection's distance is its track's, carried by the
-//!   box's scale (`K / h`, `K` the object's size constant from its measured distances) through
-//!   the range filter, so every frame still has distances, closing speeds and times to collision.
+//!   last) when the picture jumps or a confirmed track near enough to watch has no distance yet
+//!   (something new came into view that its class's size cannot range). Between depth frames a
+//!   detection's distance is its track's, carried by the box's scale (`K / h`, `K` the object's
+//!   size constant from its measured distances) through the range filter, or by its class's size
+//!   ([`crate::ranging::size`]) until one is measured, so every frame still has distances, closing
+//!   speeds and times to collision.
 //! - **Full-frame detection** every `keyframe_interval_ms`, on the first frame and when the
 //!   picture jumps ([`ChangeDetector`]).
 //! - **Between keyframes, detection only where it matters**: crops around the predicted boxes of
-//!   tracks that are near (within `watch_range_m`), closing with a time to collision under
-//!   `watch_ttc_s`, tentative, or without a distance, padded by their uncertainty, each at the
-//!   smallest scale (down to `min_crop_scale`) that keeps its object `crop_object_px` tall;
+//!   tracks that are near (within `watch_range_m`; without a distance, by their size's near
+//!   bound, or near where that is unknown) or closing with a time to collision under
+//!   `watch_ttc_s`, padded by their uncertainty, each at the smallest scale (down to
+//!   `min_crop_scale`) that keeps its object `crop_object_px` tall (tentative ones at full scale);
 //!   and the near components of the latest depth map (DARF's region, the thesis's method) that
 //!   no track explains, nearest first, up to `unexplained_max_share` of the frame. Far, slow
 //!   tracks coast on their prediction until the next keyframe and are reported with
