@@ -115,6 +115,10 @@ pub enum CameraState {
     Finished,
     /// The source can never work (not a video FFmpeg can read); not retried.
     Failed,
+    /// In a cluster: another node (`node`) owns and runs it.
+    Remote,
+    /// In a cluster: no node owns it yet (all are at their share, or it was just handed back).
+    Unowned,
 }
 
 /// `GET /v1/cameras` entries.
@@ -137,6 +141,16 @@ pub struct CameraStatus {
     /// The latest result's stage timings.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub timings_ms: Option<Timings>,
+    /// In a cluster: the node that owns the camera.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub node: Option<String>,
+}
+
+impl CameraStatus {
+    /// A camera's status before it has done anything.
+    pub fn new(spec: CameraSpec, state: CameraState) -> Self {
+        CameraStatus { spec, state, last_error: None, frames: 0, errors: 0, dropped: 0, fps: 0.0, reconnects: 0, timings_ms: None, node: None }
+    }
 }
 
 pub(crate) struct Camera {
@@ -156,8 +170,13 @@ impl Camera {
         f(&mut status);
     }
 
-    fn status(&self) -> CameraStatus {
+    pub(crate) fn status(&self) -> CameraStatus {
         self.status.lock().unwrap_or_else(|p| p.into_inner()).clone()
+    }
+
+    /// The camera's results from now on, one JSON message each.
+    pub(crate) fn subscribe(&self) -> broadcast::Receiver<Arc<str>> {
+        self.results.subscribe()
     }
 }
 
@@ -194,17 +213,7 @@ impl Cameras {
             remove_file(&owned_file);
             return Err(ApiError::new(StatusCode::CONFLICT, "conflict", format!("camera {:?} is already registered", spec.id)));
         }
-        let status = CameraStatus {
-            spec: spec.clone(),
-            state: CameraState::Starting,
-            last_error: None,
-            frames: 0,
-            errors: 0,
-            dropped: 0,
-            fps: 0.0,
-            reconnects: 0,
-            timings_ms: None,
-        };
+        let status = CameraStatus::new(spec.clone(), CameraState::Starting);
         let camera = Arc::new(Camera {
             status: Mutex::new(status.clone()),
             stop: Arc::new(AtomicBool::new(false)),
@@ -500,17 +509,39 @@ pub async fn create(State(app): State<Arc<App>>, body: Result<Json<CameraSpec>, 
     if app.shutdown.is_cancelled() {
         return ApiError::new(StatusCode::SERVICE_UNAVAILABLE, "shutting_down", "the server is shutting down").into_response();
     }
+    // In a cluster the camera is stored for all nodes; one of them claims it.
+    if let Some(cluster) = app.cluster.get() {
+        return match cluster.register(&spec).await {
+            Ok(()) => (StatusCode::CREATED, Json(CameraStatus::new(spec, CameraState::Unowned))).into_response(),
+            Err(e) => e.into_response(),
+        };
+    }
     match app.cameras.add(&app, spec) {
         Ok(status) => (StatusCode::CREATED, Json(status)).into_response(),
         Err(e) => e.into_response(),
     }
 }
 
-pub async fn list(State(app): State<Arc<App>>) -> Json<Vec<CameraStatus>> {
-    Json(app.cameras.list())
+pub async fn list(State(app): State<Arc<App>>) -> Response {
+    match app.cluster.get() {
+        Some(cluster) => match cluster.list(&app).await {
+            Ok(list) => Json(list).into_response(),
+            Err(e) => e.into_response(),
+        },
+        None => Json(app.cameras.list()).into_response(),
+    }
 }
 
 pub async fn show(State(app): State<Arc<App>>, Path(id): Path<String>) -> Response {
+    if let Some(cluster) = app.cluster.get() {
+        return match cluster.list(&app).await {
+            Ok(list) => match list.into_iter().find(|c| c.spec.id == id) {
+                Some(status) => Json(status).into_response(),
+                None => no_camera(&id).into_response(),
+            },
+            Err(e) => e.into_response(),
+        };
+    }
     match app.cameras.get(&id) {
         Some(camera) => Json(camera.status()).into_response(),
         None => no_camera(&id).into_response(),
@@ -518,6 +549,13 @@ pub async fn show(State(app): State<Arc<App>>, Path(id): Path<String>) -> Respon
 }
 
 pub async fn delete(State(app): State<Arc<App>>, Path(id): Path<String>) -> Response {
+    if let Some(cluster) = app.cluster.get() {
+        return match cluster.unregister(&id).await {
+            Ok(true) => StatusCode::NO_CONTENT.into_response(),
+            Ok(false) => no_camera(&id).into_response(),
+            Err(e) => e.into_response(),
+        };
+    }
     let removed = tokio::task::spawn_blocking(move || app.cameras.remove(&id).then_some(()).ok_or(id)).await;
     match removed {
         Ok(Ok(())) => StatusCode::NO_CONTENT.into_response(),

@@ -10,6 +10,7 @@
 //! busy stream cannot starve the others or the HTTP endpoint.
 
 pub mod cameras;
+pub mod cluster;
 pub mod error;
 pub mod http;
 pub mod listen;
@@ -106,6 +107,8 @@ pub struct App {
     /// Where uploaded videos are kept while their cameras play them; removed at shutdown.
     pub uploads_dir: std::path::PathBuf,
     pub uploads_made: AtomicU64,
+    /// The cluster this node is part of (`--nats`), set once after it connects.
+    pub cluster: std::sync::OnceLock<Arc<cluster::Cluster>>,
 }
 
 /// A started server: models loaded, workers waiting for frames.
@@ -145,6 +148,7 @@ impl Server {
                 .map_err(|e| ServerError::Io { context: "the server starts inside a Tokio runtime".into(), source: std::io::Error::other(e) })?,
             uploads_dir: std::env::temp_dir().join(format!("darf-server-uploads-{}", std::process::id())),
             uploads_made: AtomicU64::new(0),
+            cluster: std::sync::OnceLock::new(),
         });
         Ok(Server { app, workers })
     }
@@ -164,6 +168,11 @@ impl Server {
             tracing::info!("shutting down: finishing accepted frames");
             shutdown_app.shutting_down.store(true, std::sync::atomic::Ordering::SeqCst);
             shutdown_app.shutdown.cancel();
+            // A cluster node hands its cameras back at once, so the others take them over
+            // while this one finishes.
+            if let Some(cluster) = shutdown_app.cluster.get() {
+                cluster.drain(&shutdown_app).await;
+            }
         });
         listen::serve(&listener, router, listen::ConnectionLimits::of(&app.settings), app.shutdown.clone()).await;
         app.streams.close();

@@ -29,6 +29,7 @@ fn run(args: ServerArgs) -> anyhow::Result<()> {
     let listener = std::net::TcpListener::bind(args.listen).with_context(|| format!("cannot listen on {}", args.listen))?;
     listener.set_nonblocking(true).context("cannot make the listening socket non-blocking")?;
     let settings = args.settings().map_err(anyhow::Error::msg)?;
+    let cluster = args.cluster().map_err(anyhow::Error::msg)?;
     let workers = settings.workers;
     let cameras = match &args.cameras {
         Some(path) => darf_server::cameras::read_camera_file(path).map_err(anyhow::Error::msg)?,
@@ -45,10 +46,31 @@ fn run(args: ServerArgs) -> anyhow::Result<()> {
         let server = tokio::task::spawn_blocking(move || Server::start(config, settings)).await.context("loading the models")?;
         loading.stop().await;
         let server = server.context("cannot start the inference workers")?;
-        // A camera that cannot be opened is reported in its state, not fatal.
-        for spec in cameras {
-            let id = spec.id.clone();
-            server.app().cameras.add(server.app(), spec).map_err(|e| anyhow::anyhow!("camera {id:?}: {}", e.body.detail))?;
+        match cluster {
+            // A cluster node stores its file's cameras for the cluster (one another node stored
+            // first stays as it is) and runs its share of them all.
+            Some(cluster_config) => {
+                let node = cluster_config.node_id.clone();
+                let cluster = darf_server::cluster::Cluster::connect(cluster_config, &server.app().metrics).await?;
+                for spec in &cameras {
+                    if let Err(e) = cluster.register(spec).await {
+                        if e.status != axum::http::StatusCode::CONFLICT {
+                            anyhow::bail!("camera {:?}: {}", spec.id, e.body.detail);
+                        }
+                    }
+                }
+                let cluster = std::sync::Arc::new(cluster);
+                let _ = server.app().cluster.set(std::sync::Arc::clone(&cluster));
+                tokio::spawn(cluster.run(std::sync::Arc::clone(server.app())));
+                tracing::info!(node, "joined the cluster");
+            }
+            // A camera that cannot be opened is reported in its state, not fatal.
+            None => {
+                for spec in cameras {
+                    let id = spec.id.clone();
+                    server.app().cameras.add(server.app(), spec).map_err(|e| anyhow::anyhow!("camera {id:?}: {}", e.body.detail))?;
+                }
+            }
         }
         tracing::info!(%addr, workers, "models loaded; serving");
         // One line on stdout so scripts (and the tests) learn the port when --listen used port 0.

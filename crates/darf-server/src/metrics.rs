@@ -27,6 +27,11 @@ pub struct Metrics {
 }
 
 impl Metrics {
+    /// Adds a metric of another part of the server (the cluster's) to the same registry.
+    pub fn register(&self, metric: Box<dyn prometheus::core::Collector>) -> Result<(), ServerError> {
+        Ok(self.registry.register(metric)?)
+    }
+
     pub fn new() -> Result<Self, ServerError> {
         let registry = Registry::new();
         let requests = IntCounterVec::new(

@@ -74,9 +74,33 @@ pub struct ServerArgs {
     /// optionally `loop` (as `POST /v1/cameras` takes them).
     #[arg(long, value_name = "FILE")]
     pub cameras: Option<std::path::PathBuf>,
+
+    /// Join a cluster through this NATS server (with JetStream), e.g. nats://127.0.0.1:4222:
+    /// cameras are shared by all nodes, each run by the one that holds its lease.
+    #[arg(long, value_name = "URL", requires = "node_id")]
+    pub nats: Option<String>,
+
+    /// This node's name in the cluster (letters, digits, - and _).
+    #[arg(long, value_name = "NAME", requires = "nats")]
+    pub node_id: Option<String>,
+
+    /// Seconds a camera's lease lasts unrenewed before another node takes the camera over.
+    #[arg(long, value_name = "SECONDS", default_value_t = 3.0)]
+    pub lease_s: f64,
 }
 
 impl ServerArgs {
+    /// The cluster to join, if `--nats` is given.
+    pub fn cluster(&self) -> Result<Option<crate::cluster::ClusterConfig>, String> {
+        let (Some(url), Some(node_id)) = (&self.nats, &self.node_id) else { return Ok(None) };
+        if !(self.lease_s.is_finite() && self.lease_s >= 1.0) {
+            return Err(format!("--lease-s must be at least 1, got {}", self.lease_s));
+        }
+        let config = crate::cluster::ClusterConfig { url: url.clone(), node_id: node_id.clone(), lease: Duration::from_secs_f64(self.lease_s) };
+        config.check()?;
+        Ok(Some(config))
+    }
+
     /// The server's settings; an empty `--token` is refused (a `--token "$TOKEN"` whose
     /// variable is unset would otherwise run the server open).
     pub fn settings(&self) -> Result<Settings, String> {
