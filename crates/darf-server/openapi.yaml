@@ -62,8 +62,8 @@ components:
         uri: { type: string }
         loop: { type: boolean }
         state:
-          enum: [starting, running, reconnecting, finished, failed]
-          description: "reconnecting: the source broke off or cannot be opened now and is retried with backoff (0.5 s doubling to 10 s); finished: a file, not looped, played to its end; failed: not a video FFmpeg can read, not retried."
+          enum: [starting, running, reconnecting, finished, failed, remote, unowned]
+          description: "reconnecting: the source broke off or cannot be opened now and is retried with backoff (0.5 s doubling to 10 s); finished: a file, not looped, played to its end; failed: not a video FFmpeg can read, not retried; in a cluster (--nats): remote, another node (node) owns and runs it; unowned, no node has claimed it yet."
         last_error: { type: string }
         frames: { type: integer, description: Frames with a result. }
         errors: { type: integer, description: Frames that could not be decoded or processed. }
@@ -71,6 +71,7 @@ components:
         fps: { type: number, description: Results per second over the last 3 s. }
         reconnects: { type: integer }
         timings_ms: { type: object, description: The latest result's stage timings. }
+        node: { type: string, description: "In a cluster (--nats): the node that owns the camera." }
     FrameResult:
       description: One frame's result; the full schema is `schema/frame.schema.json` ($defs/result) in the repository.
       type: object

@@ -20,7 +20,7 @@
 //!     let z = 20.0 - 2.0 * t as f32; // approaching at 2 m/s
 //!     let h = 1500.0 / z; // the box grows as 1 / Z
 //!     let bbox = BBox::new(600.0 - h, 300.0 - h / 2.0, 600.0 + h, 300.0 + h / 2.0);
-//!     let out = tracker.update(t, &[TrackInput { bbox, confidence: 0.9, class_id: 2, distance_m: Some(z), centre_offset_m: 0.0, cut: Default::default(), horizon: None }]);
+//!     let out = tracker.update(t, &[TrackInput { bbox, confidence: 0.9, class_id: 2, distance_m: Some(z), centre_offset_m: 0.0, cut: Default::default(), horizon: None, prior: None }]);
 //!     // A track is reported once it has been seen `min_hits` (3) frames in a row.
 //!     assert_eq!(out[0].is_some(), frame >= 2);
 //!     if let Some(info) = out[0] {
