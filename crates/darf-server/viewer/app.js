@@ -160,6 +160,14 @@ function listItem(status) {
   uri.textContent = status.uri;
   uri.title = status.last_error || status.uri;
   item.append(name, badge, rate, uri);
+  // In a cluster (`--nats`) every node lists every camera, with the node that runs it.
+  if (status.node) {
+    const node = document.createElement("span");
+    node.className = "node";
+    node.textContent = `on ${status.node}`;
+    item.dataset.node = status.node;
+    item.append(node);
+  }
   return item;
 }
 
@@ -177,6 +185,8 @@ async function refresh() {
   $("#camera-list").replaceChildren(...cameras.map(listItem));
   const seen = new Set();
   for (const status of cameras) {
+    // Another node's camera has its picture there: it is listed, not shown.
+    if (status.state === "remote" || status.state === "unowned") continue;
     seen.add(status.id);
     if (!state.tiles.has(status.id)) state.tiles.set(status.id, new CameraTile(status.id));
     state.tiles.get(status.id).update(status);
