@@ -62,8 +62,7 @@ pub struct CameraSpec {
 
 impl CameraSpec {
     pub(crate) fn check(&self) -> Result<(), String> {
-        let id_ok = !self.id.is_empty() && self.id.len() <= 64 && self.id.chars().all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_');
-        if !id_ok {
+        if !is_valid_id(&self.id) {
             return Err(format!("camera id {:?} must be 1–64 letters, digits, - or _", self.id));
         }
         match self.uri.split_once("://") {
@@ -78,6 +77,12 @@ impl CameraSpec {
     fn is_file(&self) -> bool {
         !self.uri.contains("://")
     }
+}
+
+/// A camera's or a cluster node's name: 1–64 letters, digits, `-` or `_` (it goes into URLs,
+/// NATS subjects and key-value keys as it is).
+pub(crate) fn is_valid_id(id: &str) -> bool {
+    !id.is_empty() && id.len() <= 64 && id.chars().all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_')
 }
 
 /// The cameras of a `--cameras` file: `[[camera]]` tables.
@@ -534,11 +539,9 @@ pub async fn list(State(app): State<Arc<App>>) -> Response {
 
 pub async fn show(State(app): State<Arc<App>>, Path(id): Path<String>) -> Response {
     if let Some(cluster) = app.cluster.get() {
-        return match cluster.list(&app).await {
-            Ok(list) => match list.into_iter().find(|c| c.spec.id == id) {
-                Some(status) => Json(status).into_response(),
-                None => no_camera(&id).into_response(),
-            },
+        return match cluster.show(&app, &id).await {
+            Ok(Some(status)) => Json(status).into_response(),
+            Ok(None) => no_camera(&id).into_response(),
             Err(e) => e.into_response(),
         };
     }

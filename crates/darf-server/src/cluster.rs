@@ -50,10 +50,7 @@ pub struct ClusterConfig {
 
 impl ClusterConfig {
     pub fn check(&self) -> Result<(), String> {
-        let id_ok = !self.node_id.is_empty()
-            && self.node_id.len() <= 64
-            && self.node_id.chars().all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_');
-        if !id_ok {
+        if !crate::cameras::is_valid_id(&self.node_id) {
             return Err(format!("--node-id {:?} must be 1–64 letters, digits, - or _", self.node_id));
         }
         if self.lease < Duration::from_secs(1) {
@@ -177,17 +174,29 @@ impl Cluster {
     pub async fn list(&self, app: &App) -> Result<Vec<CameraStatus>, ApiError> {
         let specs = self.specs().await.map_err(|e| unavailable(e.to_string()))?;
         let mut out = Vec::with_capacity(specs.len());
-        for (id, spec) in specs {
-            let owner = self.owner(&id).await;
-            let local = app.cameras.get(&id).filter(|_| owner.as_deref() == Some(self.node_id()));
-            let mut status = match local {
-                Some(camera) => camera.status(),
-                None => CameraStatus::new(spec, if owner.is_some() { CameraState::Remote } else { CameraState::Unowned }),
-            };
-            status.node = owner;
-            out.push(status);
+        for spec in specs.into_values() {
+            out.push(self.status(app, spec).await);
         }
         Ok(out)
+    }
+
+    /// One camera of the cluster, as [`list`](Self::list) shows it; `None` if there is none.
+    pub async fn show(&self, app: &App, id: &str) -> Result<Option<CameraStatus>, ApiError> {
+        let value = self.specs.get(id).await.map_err(|e| unavailable(format!("cannot read the cameras: {e}")))?;
+        let Some(spec) = value.and_then(|v| serde_json::from_slice::<CameraSpec>(&v).ok()) else { return Ok(None) };
+        Ok(Some(self.status(app, spec).await))
+    }
+
+    /// A camera's status with its owner: this node's own state where it runs it.
+    async fn status(&self, app: &App, spec: CameraSpec) -> CameraStatus {
+        let owner = self.owner(&spec.id).await;
+        let local = app.cameras.get(&spec.id).filter(|_| owner.as_deref() == Some(self.node_id()));
+        let mut status = match local {
+            Some(camera) => camera.status(),
+            None => CameraStatus::new(spec, if owner.is_some() { CameraState::Remote } else { CameraState::Unowned }),
+        };
+        status.node = owner;
+        status
     }
 
     async fn owner(&self, id: &str) -> Option<String> {

@@ -141,6 +141,9 @@ async fn cameras_are_balanced_taken_over_and_handed_over_across_nodes() {
     })
     .await;
     eprintln!("owners: {balanced:?}");
+    let one: Value = http.get(n3.url("/v1/cameras/cam1")).send().await.unwrap().json().await.unwrap();
+    assert_eq!(one["node"], balanced["cam1"].as_str(), "one camera, shown by any node: {one}");
+    assert_eq!(http.get(n3.url("/v1/cameras/nope")).send().await.unwrap().status(), 404);
     // Every node lists the same owners.
     for other in [&n1, &n3] {
         wait_owners(&http, other, Duration::from_secs(5), "the same owners on every node", |o| *o == balanced).await;

@@ -443,9 +443,7 @@ impl Track {
         };
         let filtered = track.kf.bbox();
         track.add_size(det, filtered.height(), filtered.y2);
-        if track.range.is_none() {
-            track.take_prior(det);
-        }
+        track.take_prior(det);
         Some(track)
     }
 
@@ -520,10 +518,11 @@ impl Track {
         Some(z)
     }
 
-    /// A measured distance into the range filter, which starts afresh where it had only priors.
-    fn measure(&mut self, z: f32, sigma: f32, gate: f32) {
+    /// A distance measured `ago_s` seconds before the track's time into the range filter, which
+    /// starts afresh where it had only priors.
+    fn measure(&mut self, z: f32, sigma: f32, gate: f32, ago_s: f64) {
         match &mut self.range {
-            Some(range) if !self.range_prior => range.update(z, sigma, gate),
+            Some(range) if !self.range_prior => range.update_ago(z, sigma, gate, ago_s),
             _ => {
                 self.range = RangeFilter::new(z, sigma);
                 self.range_prior = false;
@@ -556,7 +555,7 @@ impl Track {
         };
         let prior = match reading {
             Some((z, sigma)) => {
-                self.measure(z, sigma, config.range_gate_sigma);
+                self.measure(z, sigma, config.range_gate_sigma, 0.0);
                 None
             }
             None => self.take_prior(det),
@@ -843,15 +842,7 @@ impl Tracker {
         let ago = self.last_timestamp.map_or(0.0, |now| now - sighting.t);
         let config = &self.config;
         if let Some(track) = self.tracks.iter_mut().find(|t| t.key == sighting.key) {
-            match &mut track.range {
-                Some(range) if !track.range_prior => {
-                    range.update_ago(distance_m, config.range_sigma_rel, config.range_gate_sigma, ago)
-                }
-                _ => {
-                    track.range = RangeFilter::new(distance_m, config.range_sigma_rel);
-                    track.range_prior = false;
-                }
-            }
+            track.measure(distance_m, config.range_sigma_rel, config.range_gate_sigma, ago);
             let det = TrackInput {
                 bbox: sighting.bbox,
                 confidence: track.confidence,
