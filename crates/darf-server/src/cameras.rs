@@ -47,8 +47,14 @@ const SUBSCRIBER_BACKLOG: usize = 16;
 pub struct CameraSpec {
     /// Letters, digits, `-` and `_`, up to 64.
     pub id: String,
-    /// A video file's path, or an `rtsp://`, `http://` or `https://` URL.
+    /// A video file's path, or an `rtsp://`, `http://` or `https://` URL; none for a pushed
+    /// camera.
+    #[serde(default, skip_serializing_if = "String::is_empty")]
     pub uri: String,
+    /// The camera's frames are pushed to NATS, on `darf.v1.frames.<id>`, by a producer that
+    /// cannot be pulled from ([`crate::pushed`]; a cluster only).
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub push: bool,
     /// A file starts over when it ends (for demos and tests).
     #[serde(default, rename = "loop")]
     pub looped: bool,
@@ -65,6 +71,12 @@ impl CameraSpec {
         if !is_valid_id(&self.id) {
             return Err(format!("camera id {:?} must be 1–64 letters, digits, - or _", self.id));
         }
+        if self.push {
+            return match self.uri.is_empty() {
+                true => Ok(()),
+                false => Err(format!("camera {:?} is pushed (its frames come on darf.v1.frames.{}): it has no uri", self.id, self.id)),
+            };
+        }
         match self.uri.split_once("://") {
             Some((scheme, _)) if !["rtsp", "http", "https"].contains(&scheme.to_ascii_lowercase().as_str()) => {
                 Err(format!("uri scheme {scheme:?} is not one darf-server pulls (rtsp, http, https or a file path)"))
@@ -75,7 +87,7 @@ impl CameraSpec {
     }
 
     fn is_file(&self) -> bool {
-        !self.uri.contains("://")
+        !self.push && !self.uri.contains("://")
     }
 }
 
@@ -159,6 +171,7 @@ impl CameraStatus {
 }
 
 pub(crate) struct Camera {
+    id: String,
     status: Mutex<CameraStatus>,
     stop: Arc<AtomicBool>,
     results: broadcast::Sender<Arc<str>>,
@@ -170,7 +183,11 @@ pub(crate) struct Camera {
 }
 
 impl Camera {
-    fn update(&self, f: impl FnOnce(&mut CameraStatus)) {
+    pub(crate) fn stopped(&self) -> bool {
+        self.stop.load(Ordering::SeqCst)
+    }
+
+    pub(crate) fn update(&self, f: impl FnOnce(&mut CameraStatus)) {
         let mut status = self.status.lock().unwrap_or_else(|p| p.into_inner());
         f(&mut status);
     }
@@ -204,6 +221,15 @@ impl Cameras {
     /// As [`Cameras::add`], for a camera that plays `owned_file` and deletes it when removed
     /// (also when it cannot be added).
     pub(crate) fn add_owning(&self, app: &Arc<App>, spec: CameraSpec, owned_file: Option<PathBuf>) -> Result<CameraStatus, ApiError> {
+        self.add_with(app, spec, owned_file, None)
+    }
+
+    /// Runs a pushed camera of the cluster on the frames of `feed`.
+    pub(crate) fn add_pushed(&self, app: &Arc<App>, spec: CameraSpec, feed: crate::pushed::Feed) -> Result<CameraStatus, ApiError> {
+        self.add_with(app, spec, None, Some(feed))
+    }
+
+    fn add_with(&self, app: &Arc<App>, spec: CameraSpec, owned_file: Option<PathBuf>, feed: Option<crate::pushed::Feed>) -> Result<CameraStatus, ApiError> {
         let remove_file = |owned_file: &Option<PathBuf>| {
             if let Some(path) = owned_file {
                 let _ = std::fs::remove_file(path);
@@ -213,6 +239,12 @@ impl Cameras {
             remove_file(&owned_file);
             return Err(ApiError::bad_request(e));
         }
+        if spec.push && feed.is_none() {
+            return Err(ApiError::bad_request(format!(
+                "camera {:?} is pushed: its frames come through NATS (darf.v1.frames.{}), so it needs a cluster (darf-server --nats)",
+                spec.id, spec.id
+            )));
+        }
         let mut cameras = self.cameras.lock().unwrap_or_else(|p| p.into_inner());
         if cameras.contains_key(&spec.id) {
             remove_file(&owned_file);
@@ -220,6 +252,7 @@ impl Cameras {
         }
         let status = CameraStatus::new(spec.clone(), CameraState::Starting);
         let camera = Arc::new(Camera {
+            id: spec.id.clone(),
             status: Mutex::new(status.clone()),
             stop: Arc::new(AtomicBool::new(false)),
             results: broadcast::channel(SUBSCRIBER_BACKLOG).0,
@@ -238,7 +271,13 @@ impl Cameras {
         let (thread_app, thread_camera) = (Arc::clone(app), Arc::clone(&camera));
         let handle = std::thread::Builder::new()
             .name(format!("camera-{}", spec.id))
-            .spawn(move || pull(thread_app, thread_camera, spec, recording))
+            .spawn(move || match feed {
+                Some(feed) => {
+                    let runtime = thread_app.runtime.clone();
+                    runtime.block_on(crate::pushed::run(thread_app, thread_camera, spec, recording, feed))
+                }
+                None => pull(thread_app, thread_camera, spec, recording),
+            })
             .map_err(|e| {
                 remove_file(&owned_file);
                 ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, "internal", format!("cannot start the camera's thread: {e}"))
@@ -278,7 +317,7 @@ impl Cameras {
 }
 
 /// The camera's thread: open, read, hand frames over, reopen, until stopped.
-fn pull(app: Arc<App>, camera: Arc<Camera>, spec: CameraSpec, mut recording: Option<Recording>) {
+fn pull(app: Arc<App>, camera: Arc<Camera>, spec: CameraSpec, recording: Option<Recording>) {
     let source = app.scheduler.register();
     let schedule = Arc::new(Mutex::new(darf_core::schedule::Scheduler::new(&app.config.schedule, &app.config.tracker)));
     let name = format!("camera-{}", spec.id);
@@ -286,53 +325,14 @@ fn pull(app: Arc<App>, camera: Arc<Camera>, spec: CameraSpec, mut recording: Opt
     type Reply = (u64, Arc<RgbImage>, oneshot::Receiver<Result<darf_core::FrameResult, FrameError>>);
     let (replies, mut in_order) = mpsc::unbounded_channel::<Reply>();
     let publisher = {
-        let camera = Arc::clone(&camera);
-        let id = spec.id.clone();
+        let mut delivery = Delivery::new(Arc::clone(&camera), recording);
         app.runtime.spawn(async move {
-            let mut recent: std::collections::VecDeque<Instant> = std::collections::VecDeque::new();
             while let Some((index, picture, reply)) = in_order.recv().await {
-                let mut shown = None;
-                let message = match reply.await {
-                    Ok(Ok(result)) => {
-                        let now = Instant::now();
-                        recent.push_back(now);
-                        while recent.front().is_some_and(|t| now.duration_since(*t) > Duration::from_secs(3)) {
-                            recent.pop_front();
-                        }
-                        let span = recent.front().map_or(0.0, |t| now.duration_since(*t).as_secs_f64());
-                        let fps = if recent.len() > 1 && span > 0.0 { (recent.len() - 1) as f64 / span } else { 0.0 };
-                        let timings = result.timings_ms;
-                        camera.update(|s| {
-                            s.frames += 1;
-                            s.fps = fps;
-                            s.timings_ms = Some(timings);
-                        });
-                        if let Some(recording) = &mut recording {
-                            recording.frame(Arc::clone(&picture), &result);
-                        }
-                        shown = Some(picture);
-                        serde_json::json!({ "type": "result", "camera_id": id, "result": result })
-                    }
-                    Ok(Err(e)) => {
-                        camera.update(|s| s.errors += 1);
-                        let body = e.body();
-                        if let Some(recording) = &mut recording {
-                            recording.failed(FailedFrame { index, timestamp_ms: None, source: id.clone(), error: body.detail.clone() });
-                        }
-                        serde_json::json!({ "type": "error", "camera_id": id, "error": body.error, "detail": body.detail })
-                    }
-                    // Replaced by a newer frame while it waited: counted when it was dropped.
-                    Err(_) => continue,
-                };
-                let message: Arc<str> = Arc::from(message.to_string());
-                if let Some(picture) = shown {
-                    camera.live.send_replace(Some(Arc::new(LiveFrame::new(picture, Arc::clone(&message)))));
-                }
-                let _ = camera.results.send(message);
+                // Replaced by a newer frame while it waited: counted when it was dropped.
+                let Ok(outcome) = reply.await else { continue };
+                delivery.deliver(index, Some(picture), outcome);
             }
-            if let Some(recording) = recording {
-                let _ = tokio::task::spawn_blocking(move || recording.finish()).await;
-            }
+            delivery.finish().await;
         })
     };
     let epoch = Instant::now();
@@ -474,6 +474,70 @@ fn pull(app: Arc<App>, camera: Arc<Camera>, spec: CameraSpec, mut recording: Opt
     // Finished once its last result is out (and recorded).
     if finished {
         camera.update(|s| s.state = CameraState::Finished);
+    }
+}
+
+/// What a camera does with each frame's outcome, in frame order: counts it, records it, shows
+/// its picture to the viewer and sends its message to the subscribers.
+pub(crate) struct Delivery {
+    camera: Arc<Camera>,
+    recording: Option<Recording>,
+    /// When the last few results came, for the camera's frames per second.
+    recent: std::collections::VecDeque<Instant>,
+}
+
+impl Delivery {
+    pub(crate) fn new(camera: Arc<Camera>, recording: Option<Recording>) -> Self {
+        Delivery { camera, recording, recent: Default::default() }
+    }
+
+    /// The frame's message (a result, or an error naming frame `index`), as the subscribers get it.
+    pub(crate) fn deliver(&mut self, index: u64, picture: Option<Arc<RgbImage>>, outcome: Result<darf_core::FrameResult, FrameError>) -> Arc<str> {
+        let (camera, id) = (&self.camera, &self.camera.id);
+        let mut shown = None;
+        let message = match outcome {
+            Ok(result) => {
+                let now = Instant::now();
+                self.recent.push_back(now);
+                while self.recent.front().is_some_and(|t| now.duration_since(*t) > Duration::from_secs(3)) {
+                    self.recent.pop_front();
+                }
+                let span = self.recent.front().map_or(0.0, |t| now.duration_since(*t).as_secs_f64());
+                let fps = if self.recent.len() > 1 && span > 0.0 { (self.recent.len() - 1) as f64 / span } else { 0.0 };
+                let timings = result.timings_ms;
+                camera.update(|s| {
+                    s.frames += 1;
+                    s.fps = fps;
+                    s.timings_ms = Some(timings);
+                });
+                if let (Some(recording), Some(picture)) = (&mut self.recording, &picture) {
+                    recording.frame(Arc::clone(picture), &result);
+                }
+                shown = picture;
+                serde_json::json!({ "type": "result", "camera_id": id, "result": result })
+            }
+            Err(e) => {
+                camera.update(|s| s.errors += 1);
+                let body = e.body();
+                if let Some(recording) = &mut self.recording {
+                    recording.failed(FailedFrame { index, timestamp_ms: None, source: id.clone(), error: body.detail.clone() });
+                }
+                serde_json::json!({ "type": "error", "camera_id": id, "frame": index, "error": body.error, "detail": body.detail })
+            }
+        };
+        let message: Arc<str> = Arc::from(message.to_string());
+        if let Some(picture) = shown {
+            camera.live.send_replace(Some(Arc::new(LiveFrame::new(picture, Arc::clone(&message)))));
+        }
+        let _ = camera.results.send(Arc::clone(&message));
+        message
+    }
+
+    /// Closes the recording, once the last result is in it.
+    pub(crate) async fn finish(self) {
+        if let Some(recording) = self.recording {
+            let _ = tokio::task::spawn_blocking(move || recording.finish()).await;
+        }
     }
 }
 

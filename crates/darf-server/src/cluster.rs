@@ -15,6 +15,7 @@
 //!   camera's usual result message plus `node` and `lease` (the claim's revision: a new owner
 //!   starts the camera's tracker afresh, and its `lease` says so), with the message id
 //!   `<camera>:<lease>:<frame>` so a retried publish is stored once.
+//! - **Pushed cameras** take their frames from the stream `DARF_FRAMES` ([`crate::pushed`]).
 
 use std::collections::BTreeMap;
 use std::sync::Arc;
@@ -26,6 +27,7 @@ use tokio::sync::{broadcast, Mutex};
 
 use crate::cameras::{CameraSpec, CameraState, CameraStatus};
 use crate::error::{ApiError, ServerError};
+use crate::pushed::Feed;
 use crate::App;
 
 const SPECS: &str = "darf_cameras";
@@ -34,6 +36,8 @@ const NODES: &str = "darf_nodes";
 const RESULTS_STREAM: &str = "DARF_RESULTS";
 /// Results are kept this long in their stream.
 const RESULTS_MAX_AGE: Duration = Duration::from_secs(3600);
+/// A round that takes longer than this (a broker that stopped answering) is given up.
+const ROUND_TIMEOUT: Duration = Duration::from_secs(10);
 /// A publish retried within this is stored once.
 const DUPLICATE_WINDOW: Duration = Duration::from_secs(120);
 
@@ -66,7 +70,15 @@ struct Owned {
     revision: u64,
     /// The claim's revision, in every result of this ownership.
     epoch: u64,
-    publisher: tokio::task::JoinHandle<()>,
+    /// Publishes a pulled camera's results (a pushed one publishes its own).
+    publisher: Option<tokio::task::JoinHandle<()>>,
+}
+
+/// What every result of one ownership carries: the node, and the claim's revision (`lease`).
+#[derive(Debug, Clone)]
+pub struct Tag {
+    pub node: String,
+    pub epoch: u64,
 }
 
 /// This node's view of the cluster.
@@ -89,9 +101,11 @@ pub struct ClusterMetrics {
     pub lost: prometheus::IntCounter,
     pub published: prometheus::IntCounter,
     pub publish_errors: prometheus::IntCounter,
+    /// From a result's publish to JetStream's acknowledgement, s.
+    pub publish_seconds: prometheus::Histogram,
 }
 
-fn nats_error(what: &str, e: impl std::fmt::Display) -> ServerError {
+pub(crate) fn nats_error(what: &str, e: impl std::fmt::Display) -> ServerError {
     ServerError::Io { context: format!("NATS: {what}"), source: std::io::Error::other(e.to_string()) }
 }
 
@@ -137,6 +151,7 @@ impl Cluster {
         })
         .await
         .map_err(|e| nats_error("the results stream", e))?;
+        crate::pushed::create_stream(&js).await?;
         let metrics = ClusterMetrics::register(metrics)?;
         Ok(Cluster { config, js, specs, leases, nodes, owned: Mutex::new(BTreeMap::new()), metrics })
     }
@@ -250,8 +265,11 @@ impl Cluster {
                     _ => released = None,
                 },
             }
-            if let Err(e) = self.round(&app).await {
-                tracing::warn!(node = self.node_id(), "cluster round failed: {e}");
+            // A broker that stops answering must not stall the node's rounds for good.
+            match tokio::time::timeout(ROUND_TIMEOUT, self.round(&app)).await {
+                Ok(Ok(())) => {}
+                Ok(Err(e)) => tracing::warn!(node = self.node_id(), "cluster round failed: {e}"),
+                Err(_) => tracing::warn!(node = self.node_id(), "cluster round took over {ROUND_TIMEOUT:?}: given up, the next one starts"),
             }
         }
     }
@@ -263,7 +281,9 @@ impl Cluster {
         // Renew what is still ours and still registered.
         let owned_ids: Vec<String> = self.owned.lock().await.keys().cloned().collect();
         for id in owned_ids {
-            if !specs.contains_key(&id) {
+            // A listing may come back short while the broker is busy: a camera is gone only
+            // when reading its own key says so.
+            if !specs.contains_key(&id) && matches!(self.specs.get(&id).await, Ok(None)) {
                 let _ = self.leases.purge(&id).await;
                 self.stop(app, &id).await;
                 continue;
@@ -284,7 +304,8 @@ impl Cluster {
                 }
             }
         }
-        let share = specs.len().div_ceil(self.live_nodes().await);
+        let live = self.live_nodes().await;
+        let share = specs.len().div_ceil(live);
         let owned = self.owned.lock().await.len();
         if owned > share {
             // One a round, so that the cluster settles without every node giving all back.
@@ -302,7 +323,13 @@ impl Cluster {
             if self.owned.lock().await.contains_key(&id) || self.owner(&id).await.is_some() {
                 continue;
             }
-            let Ok(revision) = self.leases.create(&id, node.clone()).await else { continue };
+            let revision = match self.leases.create(&id, node.clone()).await {
+                Ok(revision) => revision,
+                Err(e) => {
+                    tracing::debug!(camera = id, node = self.node_id(), "not claimed: {e}");
+                    continue;
+                }
+            };
             self.start(app, spec, revision).await;
         }
         Ok(())
@@ -310,9 +337,14 @@ impl Cluster {
 
     /// Runs a camera whose lease this node just won, publishing its results.
     async fn start(&self, app: &Arc<App>, spec: CameraSpec, revision: u64) {
-        let id = spec.id.clone();
+        let (id, pushed) = (spec.id.clone(), spec.push);
         let add_app = Arc::clone(app);
-        let added = tokio::task::spawn_blocking(move || add_app.cameras.add(&add_app, spec)).await;
+        let feed = pushed.then(|| self.feed(revision));
+        let added = tokio::task::spawn_blocking(move || match feed {
+            Some(feed) => add_app.cameras.add_pushed(&add_app, spec, feed),
+            None => add_app.cameras.add(&add_app, spec),
+        })
+        .await;
         let camera = match added {
             Ok(Ok(_)) => app.cameras.get(&id),
             Ok(Err(e)) => {
@@ -331,8 +363,13 @@ impl Cluster {
         self.metrics.takeovers.inc();
         self.metrics.owned.inc();
         tracing::info!(camera = id, node = self.node_id(), lease = revision, "camera claimed");
-        let publisher = tokio::spawn(publish(self.js.clone(), camera.subscribe(), id.clone(), self.node_id().to_owned(), revision, self.metrics.clone()));
+        let publisher = (!pushed).then(|| tokio::spawn(publish(self.feed(revision), camera.subscribe(), id.clone())));
         self.owned.lock().await.insert(id, Owned { revision, epoch: revision, publisher });
+    }
+
+    /// What a camera claimed at lease revision `epoch` publishes with.
+    fn feed(&self, epoch: u64) -> Feed {
+        Feed { js: self.js.clone(), tag: Tag { node: self.node_id().to_owned(), epoch }, metrics: self.metrics.clone() }
     }
 
     /// Stops a camera this node owned (its last results still go out).
@@ -342,7 +379,9 @@ impl Cluster {
         let (remove_app, remove_id) = (Arc::clone(app), id.to_owned());
         let _ = tokio::task::spawn_blocking(move || remove_app.cameras.remove(&remove_id)).await;
         // The camera's channel closed with it: the publisher ends after its last result.
-        let _ = tokio::time::timeout(Duration::from_secs(5), owned.publisher).await;
+        if let Some(publisher) = owned.publisher {
+            let _ = tokio::time::timeout(Duration::from_secs(5), publisher).await;
+        }
         tracing::info!(camera = id, node = self.node_id(), lease = owned.epoch, "camera given back");
     }
 
@@ -358,8 +397,8 @@ impl Cluster {
     }
 }
 
-/// Publishes a camera's results to its subject until the camera stops.
-async fn publish(js: jetstream::Context, mut results: broadcast::Receiver<Arc<str>>, id: String, node: String, epoch: u64, metrics: ClusterMetrics) {
+/// Publishes a pulled camera's results to its subject until the camera stops.
+async fn publish(feed: Feed, mut results: broadcast::Receiver<Arc<str>>, id: String) {
     let subject = format!("darf.v1.results.{id}");
     let mut seq = 0u64;
     loop {
@@ -372,22 +411,38 @@ async fn publish(js: jetstream::Context, mut results: broadcast::Receiver<Arc<st
             Err(broadcast::error::RecvError::Closed) => break,
         };
         seq += 1;
-        let Ok(mut message) = serde_json::from_str::<serde_json::Value>(&text) else { continue };
-        let frame = message["result"]["frame"].as_u64().map_or_else(|| format!("e{seq}"), |f| f.to_string());
-        message["node"] = node.clone().into();
-        message["lease"] = epoch.into();
+        let frame = serde_json::from_str::<serde_json::Value>(&text)
+            .ok()
+            .and_then(|m| m["result"]["frame"].as_u64().or(m["frame"].as_u64()))
+            .map_or_else(|| format!("e{seq}"), |f| f.to_string());
+        feed.publish(&subject, &format!("{id}:{}:{frame}", feed.tag.epoch), &text).await;
+    }
+}
+
+impl Feed {
+    /// Stores one result message on `subject`, with `node` and `lease` added and message id
+    /// `msg_id`; `false` where JetStream did not take it.
+    pub(crate) async fn publish(&self, subject: &str, msg_id: &str, text: &str) -> bool {
+        let Ok(mut message) = serde_json::from_str::<serde_json::Value>(text) else { return false };
+        message["node"] = self.tag.node.clone().into();
+        message["lease"] = self.tag.epoch.into();
         let mut headers = async_nats::HeaderMap::new();
-        headers.insert("Nats-Msg-Id", format!("{id}:{epoch}:{frame}").as_str());
-        let payload = message.to_string();
-        let sent = match js.publish_with_headers(subject.clone(), headers, payload.into()).await {
+        headers.insert("Nats-Msg-Id", msg_id);
+        let started = std::time::Instant::now();
+        let sent = match self.js.publish_with_headers(subject.to_owned(), headers, message.to_string().into()).await {
             Ok(ack) => ack.await.map(|_| ()).map_err(|e| e.to_string()),
             Err(e) => Err(e.to_string()),
         };
         match sent {
-            Ok(()) => metrics.published.inc(),
+            Ok(()) => {
+                self.metrics.published.inc();
+                self.metrics.publish_seconds.observe(started.elapsed().as_secs_f64());
+                true
+            }
             Err(e) => {
-                metrics.publish_errors.inc();
-                tracing::warn!(camera = id, "cannot publish a result: {e}");
+                self.metrics.publish_errors.inc();
+                tracing::warn!(subject, "cannot publish a result: {e}");
+                false
             }
         }
     }
@@ -412,6 +467,13 @@ impl ClusterMetrics {
             lost: counter("darf_leases_lost_total", "Leases this node failed to renew")?,
             published: counter("darf_results_published_total", "Results published to JetStream")?,
             publish_errors: counter("darf_results_publish_errors_total", "Results JetStream did not take")?,
+            publish_seconds: {
+                let buckets = vec![0.0005, 0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.25, 1.0];
+                let opts = prometheus::HistogramOpts::new("darf_results_publish_seconds", "From a result's publish to JetStream's acknowledgement").buckets(buckets);
+                let h = prometheus::Histogram::with_opts(opts)?;
+                metrics.register(Box::new(h.clone()))?;
+                h
+            },
         })
     }
 }

@@ -17,6 +17,7 @@ pub mod listen;
 pub mod live;
 pub mod metrics;
 pub mod options;
+pub mod pushed;
 pub mod recording;
 pub mod stream;
 pub mod uploads;

@@ -194,7 +194,7 @@ pub struct FrameLimits {
 /// 186 kB). The cost counted is the decoded buffer at the file's own bytes per pixel, once more
 /// for the decoder's working copy, and the RGB copy the pipeline takes; the decoder's own
 /// allocations are capped at the same budget.
-fn decode_frame(bytes: &[u8], source_name: &str, limits: FrameLimits) -> Result<RgbImage, FrameError> {
+pub(crate) fn decode_frame(bytes: &[u8], source_name: &str, limits: FrameLimits) -> Result<RgbImage, FrameError> {
     let bad = |detail: String| FrameError::BadImage(format!("{source_name}: {detail}"));
     let format = image::guess_format(bytes).map_err(|_| bad("not an image (unrecognised bytes; send JPEG or PNG)".into()))?;
     if !matches!(format, ImageFormat::Jpeg | ImageFormat::Png) {

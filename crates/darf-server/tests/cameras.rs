@@ -107,6 +107,8 @@ async fn sources_that_cannot_work_are_reported_not_fatal() {
         (json!({"id": "a", "uri": "ftp://example/cam"}), "ftp"),
         (json!({"id": "no spaces", "uri": "x.mp4"}), "camera id"),
         (json!({"id": "a"}), "uri"),
+        // Pushed frames come through NATS: a single node has none.
+        (json!({"id": "p", "push": true}), "--nats"),
     ] {
         let r = post(body.clone()).await.unwrap();
         assert_eq!(r.status(), 400, "{body}");
