@@ -46,20 +46,29 @@ components:
         detail: { type: string, description: What was wrong, in words. }
     CameraSpec:
       type: object
-      required: [id, uri]
+      required: [id]
       additionalProperties: false
       properties:
         id: { type: string, pattern: "^[A-Za-z0-9_-]{1,64}$" }
-        uri: { type: string, description: "A video file's path on the server, or an rtsp://, http:// or https:// URL." }
+        uri: { type: string, description: "A video file's path on the server, or an rtsp://, http:// or https:// URL; required unless push." }
+        push:
+          type: boolean
+          default: false
+          description: "In a cluster (--nats): the camera's frames are pushed to NATS on darf.v1.frames.<id> (JPEG or PNG, header Darf-Timestamp-Ms), each processed once its owner reads it and acknowledged once its result is stored; no uri. A single node refuses it (400)."
+        camera:
+          type: object
+          description: "The camera's own calibration, the [camera] section's fields with mode given (fx, fy, cx, cy required; height_m, pitch_deg, roll_deg): used for its frames in place of the server's, and stored with it in a cluster. One that cannot be resolved gets 400."
         loop: { type: boolean, default: false, description: A file starts over when it ends. }
         jsonl: { type: string, description: "Also write each result as a JSON line to this file on the server (400 at registration when it cannot be created)." }
         mcap: { type: string, description: "Also record each frame and result to this Foxglove MCAP file on the server; complete once the camera is removed or finished." }
     CameraStatus:
       type: object
-      required: [id, uri, loop, state, frames, errors, dropped, fps, reconnects]
+      required: [id, loop, state, frames, errors, dropped, fps, reconnects]
       properties:
         id: { type: string }
-        uri: { type: string }
+        uri: { type: string, description: Absent for a pushed camera. }
+        push: { type: boolean }
+        camera: { type: object, description: "The camera's own calibration, where it has one." }
         loop: { type: boolean }
         state:
           enum: [starting, running, reconnecting, finished, failed, remote, unowned]
@@ -292,7 +301,7 @@ paths:
   /v1/cameras/{id}/results:
     parameters: [{ name: id, in: path, required: true, schema: { type: string } }]
     get:
-      summary: "The camera's results as they come (WebSocket): one text message per frame, `{\"type\": \"result\", \"camera_id\", \"result\": FrameResult}` or `{\"type\": \"error\", \"camera_id\", \"error\", \"detail\"}`; a subscriber that falls 16 results behind gets `{\"type\": \"missed\", \"results\": n}` instead of holding the camera up."
+      summary: "The camera's results as they come (WebSocket): one text message per frame, `{\"type\": \"result\", \"camera_id\", \"result\": FrameResult}` or `{\"type\": \"error\", \"camera_id\", \"frame\", \"error\", \"detail\"}`; a subscriber that falls 16 results behind gets `{\"type\": \"missed\", \"results\": n}` instead of holding the camera up."
       security: [{ bearer: [] }, {}]
       responses:
         "101": { description: Switching to WebSocket. }

@@ -20,6 +20,7 @@ use axum::http::StatusCode;
 use axum::response::{IntoResponse, Response};
 use axum::Json;
 use darf_core::output::Timings;
+use darf_core::ranging::camera::{Camera as Calibration, CameraConfig, CameraMode};
 use darf_core::video::{VideoItem, VideoOptions, VideoReader};
 use serde::{Deserialize, Serialize};
 use image::RgbImage;
@@ -64,12 +65,23 @@ pub struct CameraSpec {
     /// Also record each frame and result to this Foxglove MCAP file on the server.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub mcap: Option<PathBuf>,
+    /// This camera's own calibration (`[camera]`'s fields with `mode = "given"`), for its frames
+    /// in place of the server's; in a cluster it is stored with the camera, so every owner
+    /// ranges with it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub camera: Option<CameraConfig>,
 }
 
 impl CameraSpec {
     pub(crate) fn check(&self) -> Result<(), String> {
         if !is_valid_id(&self.id) {
             return Err(format!("camera id {:?} must be 1–64 letters, digits, - or _", self.id));
+        }
+        if let Some(camera) = &self.camera {
+            if camera.mode != CameraMode::Given {
+                return Err(format!("camera {:?}: its own calibration must be given (mode \"given\"), not {:?}", self.id, camera.mode));
+            }
+            camera.resolve().map_err(|e| format!("camera {:?}: {e}", self.id))?;
         }
         if self.push {
             return match self.uri.is_empty() {
@@ -84,6 +96,11 @@ impl CameraSpec {
             _ if self.uri.trim().is_empty() => Err("uri is empty".into()),
             _ => Ok(()),
         }
+    }
+
+    /// The camera's own calibration, checked at registration.
+    pub(crate) fn calibration(&self) -> Option<Calibration> {
+        self.camera.as_ref().and_then(|c| c.resolve().ok())
     }
 
     fn is_file(&self) -> bool {
@@ -335,6 +352,7 @@ fn pull(app: Arc<App>, camera: Arc<Camera>, spec: CameraSpec, recording: Option<
             delivery.finish().await;
         })
     };
+    let calibration = spec.calibration();
     let epoch = Instant::now();
     let mut index = 0u64;
     let mut backoff = FIRST_BACKOFF;
@@ -410,6 +428,7 @@ fn pull(app: Arc<App>, camera: Arc<Camera>, spec: CameraSpec, recording: Option<
                 reply,
                 // The camera's clock runs on across reconnects and loops.
                 schedule: Some((Arc::clone(&schedule), clock)),
+                camera: calibration,
                 queued: Queued::new(&app.metrics.queue_depth),
                 enqueued_at: Instant::now(),
             };

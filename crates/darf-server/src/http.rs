@@ -130,6 +130,7 @@ async fn detect(
         options,
         reply,
         schedule: None,
+        camera: None,
         queued: Queued::new(&app.metrics.queue_depth),
         enqueued_at: Instant::now(),
     };

@@ -125,6 +125,7 @@ pub(crate) async fn run(app: Arc<App>, camera: Arc<Camera>, spec: CameraSpec, re
     let limits = FrameLimits { max_pixels: app.settings.max_pixels, max_decode_bytes: app.settings.max_decode_bytes };
     let name = format!("camera-{id}");
     let mut delivery = Delivery::new(Arc::clone(&camera), recording);
+    let calibration = spec.calibration();
     let results = format!("darf.v1.results.{id}");
     let mut consumer = None;
     let mut kept: std::collections::BTreeMap<u64, Arc<str>> = Default::default();
@@ -183,7 +184,7 @@ pub(crate) async fn run(app: Arc<App>, camera: Arc<Camera>, spec: CameraSpec, re
             let text = match kept.get(&seq) {
                 Some(text) => Arc::clone(text),
                 None => {
-                    let outcome = process(&app, &schedule, source.id, &name, limits, message.payload.clone(), seq, header, stored_s).await;
+                    let outcome = process(&app, &schedule, source.id, &name, limits, message.payload.clone(), seq, header, stored_s, calibration).await;
                     let (picture, outcome) = match outcome {
                         Ok((picture, result)) => (Some(picture), Ok(result)),
                         Err(e) => (None, Err(e)),
@@ -225,6 +226,7 @@ async fn process(
     seq: u64,
     header: Option<String>,
     stored_s: f64,
+    camera: Option<darf_core::ranging::camera::Camera>,
 ) -> Result<(Arc<image::RgbImage>, darf_core::FrameResult), FrameError> {
     let t = match header {
         None => stored_s,
@@ -247,6 +249,7 @@ async fn process(
             options: Default::default(),
             reply,
             schedule: Some((Arc::clone(schedule), t)),
+            camera,
             queued: Queued::new(&app.metrics.queue_depth),
             enqueued_at: Instant::now(),
         };

@@ -366,6 +366,7 @@ fn submit(
         options,
         reply,
         schedule: Some((schedule.clone(), t)),
+        camera: None,
         queued,
         enqueued_at: Instant::now(),
     };

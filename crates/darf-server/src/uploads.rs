@@ -100,7 +100,7 @@ fn admit(app: &App, query: Result<Query<UploadQuery>, QueryRejection>, headers: 
         Some(id) => id,
         None => (number..).map(|n| format!("upload-{n}")).find(|id| app.cameras.get(id).is_none()).unwrap_or_default(),
     };
-    let spec = CameraSpec { id, uri: "upload".into(), looped: query.looped.unwrap_or(false), jsonl: None, mcap: None, push: false };
+    let spec = CameraSpec { id, uri: "upload".into(), looped: query.looped.unwrap_or(false), jsonl: None, mcap: None, push: false, camera: None };
     spec.check().map_err(ApiError::bad_request)?;
     Ok(Admitted { spec, number })
 }

@@ -47,6 +47,8 @@ pub struct Job {
     /// A stream's schedule (which tracks it) and the frame's time on the stream's clock,
     /// seconds; `None` for a single frame.
     pub schedule: Option<(StreamSchedule, f64)>,
+    /// The source's own calibration, for this frame in place of the server's.
+    pub camera: Option<darf_core::ranging::camera::Camera>,
     /// Keeps the frame counted as waiting until a worker takes it.
     pub queued: Queued,
     pub enqueued_at: Instant,
@@ -308,14 +310,24 @@ impl Workers {
 
 fn work(mut pipeline: Pipeline, scheduler: &Scheduler, metrics: &Metrics, limits: FrameLimits) {
     while let Some(job) = scheduler.next() {
-        let Job { frame, index, source_name, options, reply, queued, enqueued_at, schedule } = job;
+        let Job { frame, index, source_name, options, reply, queued, enqueued_at, schedule, camera } = job;
         drop(queued);
         metrics.observe_stage("queue", enqueued_at.elapsed().as_secs_f64());
+        // A source with its own calibration ranges with it; the server's comes back after.
+        let server_camera = camera.map(|own| (pipeline.ranger().camera().cloned(), pipeline.set_camera(Some(own))));
         // A panic inside the pipeline must cost one frame, not the worker.
-        let outcome = std::panic::catch_unwind(AssertUnwindSafe(|| {
-            process(&mut pipeline, &frame, index, &source_name, &options, schedule.as_ref(), limits, metrics)
-        }))
-        .unwrap_or_else(|_| Err(FrameError::Internal(format!("the pipeline panicked on {source_name}"))));
+        let outcome = match &server_camera {
+            Some((_, Err(e))) => Err(FrameError::BadOptions(format!("{source_name}: its calibration: {e}"))),
+            _ => std::panic::catch_unwind(AssertUnwindSafe(|| {
+                process(&mut pipeline, &frame, index, &source_name, &options, schedule.as_ref(), limits, metrics)
+            }))
+            .unwrap_or_else(|_| Err(FrameError::Internal(format!("the pipeline panicked on {source_name}")))),
+        };
+        if let Some((saved, _)) = server_camera {
+            if let Err(e) = pipeline.set_camera(saved) {
+                tracing::error!("cannot restore the server's camera after {source_name}: {e}");
+            }
+        }
         let _ = reply.send(outcome);
     }
 }
@@ -376,6 +388,7 @@ mod tests {
             options: FrameOptions::default(),
             reply,
             schedule: None,
+            camera: None,
             queued: Queued::new(gauge),
             enqueued_at: Instant::now(),
         };

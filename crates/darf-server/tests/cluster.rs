@@ -125,9 +125,8 @@ async fn push_frames(js: async_nats::jetstream::Context, camera: &str, fps: f64,
     stored
 }
 
-/// Frame → stored messages of one camera's results, as the results stream keeps them (after
-/// deduplication).
-async fn stored_results(js: &async_nats::jetstream::Context, camera: &str) -> BTreeMap<u64, usize> {
+/// One camera's result messages as the results stream keeps them (after deduplication).
+async fn stored_results(js: &async_nats::jetstream::Context, camera: &str) -> Vec<Value> {
     use async_nats::jetstream::consumer;
     use futures_util::TryStreamExt;
     let stream = js.get_stream("DARF_RESULTS").await.expect("the results stream");
@@ -142,10 +141,18 @@ async fn stored_results(js: &async_nats::jetstream::Context, camera: &str) -> BT
         .await
         .expect("an ordered consumer");
     let mut messages = reader.messages().await.expect("messages");
-    let mut frames = BTreeMap::new();
+    let mut stored = Vec::new();
     for _ in 0..count {
         let Ok(Some(Ok(m))) = tokio::time::timeout(Duration::from_secs(10), messages.next()).await else { break };
-        let v: Value = serde_json::from_slice(&m.payload).expect("a stored result is JSON");
+        stored.push(serde_json::from_slice(&m.payload).expect("a stored result is JSON"));
+    }
+    stored
+}
+
+/// Frame → how many messages of `stored` are its.
+fn per_frame(stored: &[Value]) -> BTreeMap<u64, usize> {
+    let mut frames = BTreeMap::new();
+    for v in stored {
         let frame = v["result"]["frame"].as_u64().or(v["frame"].as_u64()).expect("a stored result names its frame");
         *frames.entry(frame).or_insert(0) += 1;
     }
@@ -196,7 +203,8 @@ async fn cameras_are_balanced_taken_over_and_handed_over_across_nodes() {
     let ids: Vec<String> = (1..=5).map(|i| format!("cam{i}")).chain(["push1".to_owned()]).collect();
     for id in &ids {
         let spec = match id.as_str() {
-            "push1" => serde_json::json!({ "id": id, "push": true }),
+            // KITTI's camera, for the KITTI frames it is fed.
+            "push1" => serde_json::json!({ "id": id, "push": true, "camera": { "fx": 721.5, "fy": 721.5, "cx": 609.6, "cy": 172.9, "height_m": 1.65 } }),
             _ => serde_json::json!({ "id": id, "uri": video, "loop": true }),
         };
         let response = http.post(nodes["n1"].url("/v1/cameras")).json(&spec).send().await.unwrap();
@@ -204,8 +212,12 @@ async fn cameras_are_balanced_taken_over_and_handed_over_across_nodes() {
     }
     let again = http.post(nodes["n2"].url("/v1/cameras")).json(&serde_json::json!({ "id": "cam1", "uri": video })).send().await.unwrap();
     assert_eq!(again.status(), 409, "an id taken on another node is taken");
-    let bad = http.post(nodes["n2"].url("/v1/cameras")).json(&serde_json::json!({ "id": "push2", "push": true, "uri": video })).send().await.unwrap();
-    assert_eq!(bad.status(), 400, "a pushed camera has no uri");
+    for (bad, why) in [
+        (serde_json::json!({ "id": "push2", "push": true, "uri": video }), "a pushed camera has no uri"),
+        (serde_json::json!({ "id": "push2", "push": true, "camera": { "fx": 700.0 } }), "a calibration without cx is refused"),
+    ] {
+        assert_eq!(http.post(nodes["n2"].url("/v1/cameras")).json(&bad).send().await.unwrap().status(), 400, "{why}");
+    }
     // The producer pushes from the start, through the failovers and the broker's restart.
     let js = async_nats::jetstream::new(client.clone());
     let stop_pushing = Arc::new(AtomicBool::new(false));
@@ -333,10 +345,11 @@ async fn cameras_are_balanced_taken_over_and_handed_over_across_nodes() {
         assert_eq!(http.delete(n1.url(&format!("/v1/cameras/{id}"))).send().await.unwrap().status(), 204);
     }
     let deadline = Instant::now() + Duration::from_secs(90);
-    let stored = loop {
-        let stored = stored_results(&js, "push1").await;
+    let (stored, messages) = loop {
+        let messages = stored_results(&js, "push1").await;
+        let stored = per_frame(&messages);
         if pushed.iter().all(|f| stored.contains_key(f)) || Instant::now() > deadline {
-            break stored;
+            break (stored, messages);
         }
         tokio::time::sleep(Duration::from_millis(500)).await;
     };
@@ -347,6 +360,19 @@ async fn cameras_are_balanced_taken_over_and_handed_over_across_nodes() {
     assert!(lost.is_empty(), "pushed frames without a result: {lost:?}");
     assert!(twice.is_empty(), "pushed frames with more than one result: {twice:?}");
     assert_eq!(stored.len(), pushed.len(), "results for frames never pushed");
+    // Its own calibration went with it to every owner: ranged with a camera (the others,
+    // without one, by the depth net's metres).
+    let methods: BTreeSet<(String, String)> = messages
+        .iter()
+        .filter(|v| v["type"] == "result")
+        .map(|v| (v["node"].as_str().unwrap_or_default().to_owned(), v["result"]["ranging"]["method"].as_str().unwrap_or_default().to_owned()))
+        .collect();
+    let owners: BTreeSet<&String> = methods.iter().map(|(node, _)| node).collect();
+    eprintln!("pushed camera: ranged by {methods:?}");
+    assert!(owners.len() >= 2, "the pushed camera's results come from one node: {methods:?}");
+    assert!(methods.iter().all(|(_, m)| m != "depth-metric" && !m.is_empty()), "ranged without its calibration: {methods:?}");
+    let pulled: Vec<Value> = stored_results(&js, "cam1").await;
+    assert!(pulled.iter().filter(|v| v["type"] == "result").all(|v| v["result"]["ranging"]["method"] == "depth-metric"), "a camera without its own calibration ranges by the net's metres");
 
     // Per camera and lease, results come in frame order (a pushed frame's result published
     // again after a lost acknowledgement is the same message, stored once).
