@@ -45,7 +45,7 @@ const HEARTBEAT: Duration = Duration::from_secs(2);
 /// (its acknowledgement or its result's publish lost): redone, it would come out of time order.
 const KEPT_RESULTS: usize = 64;
 /// How long the camera waits for a frame before it checks whether it was stopped.
-const FETCH_WAIT: Duration = Duration::from_millis(500);
+const FRAME_WAIT: Duration = Duration::from_millis(500);
 
 /// The subject a camera's frames are pushed on.
 pub fn subject(camera_id: &str) -> String {
@@ -142,7 +142,7 @@ pub(crate) async fn run(app: Arc<App>, camera: Arc<Camera>, spec: CameraSpec, re
                         s.state = CameraState::Reconnecting;
                         s.last_error = Some(e.to_string());
                     });
-                    tokio::time::sleep(FETCH_WAIT).await;
+                    tokio::time::sleep(FRAME_WAIT).await;
                     continue;
                 }
             },
@@ -152,13 +152,13 @@ pub(crate) async fn run(app: Arc<App>, camera: Arc<Camera>, spec: CameraSpec, re
             Err(e) => {
                 tracing::warn!(camera = id, "cannot read pushed frames: {e}");
                 consumer = None;
-                tokio::time::sleep(FETCH_WAIT).await;
+                tokio::time::sleep(FRAME_WAIT).await;
                 continue;
             }
         };
         let mut idle_since = Instant::now();
         while !camera.stopped() {
-            let message = match tokio::time::timeout(FETCH_WAIT, messages.next()).await {
+            let message = match tokio::time::timeout(FRAME_WAIT, messages.next()).await {
                 // Nothing new: look whether the camera was stopped, and whether frames are held
                 // back from it.
                 Err(_) if idle_since.elapsed() >= IDLE_CHECK => {
