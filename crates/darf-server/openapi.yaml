@@ -313,7 +313,7 @@ paths:
       - { name: access_token, in: query, required: false, description: "The bearer token, for browsers (they cannot set headers on a WebSocket).", schema: { type: string } }
     get:
       summary: "The viewer's feed (WebSocket): per frame shown, a text message `{\"type\": \"frame\", \"view\": {fx, cx, fx_source, ttc_warning_s, hfov_deg?}, \"frame\": {\"type\": \"result\", \"camera_id\", \"result\": FrameResult}}`, then a binary message with the picture as JPEG."
-      description: Each viewer gets at most `fps` frames a second, always the newest, so a slow browser skips frames and never holds the camera up. `view` gives the focal length and principal point (configured, or from the assumed field of view) that place objects on the ground.
+      description: Each viewer gets at most `fps` frames a second, always the newest, so a slow browser skips frames and never holds the camera up. `view` gives the focal length and principal point (the camera's own calibration, the configured camera, or the assumed field of view) that place objects on the ground.
       security: [{ bearer: [] }, {}]
       responses:
         "101": { description: Switching to WebSocket. }

@@ -59,11 +59,12 @@ pub struct LiveQuery {
 }
 
 /// What the viewer needs beside each result to place objects on the ground: the focal length and
-/// principal point, from the configured camera or else the assumed field of view.
-fn view(app: &App, width: u32) -> serde_json::Value {
+/// principal point, from the camera's own calibration, the configured camera, or else the
+/// assumed field of view.
+fn view(app: &App, own: Option<darf_core::ranging::camera::Camera>, width: u32) -> serde_json::Value {
     let ttc_warning_s = app.config.tracker.ttc_warning_s;
     let configured = app.config.camera.as_ref().filter(|c| c.mode == CameraMode::Given).and_then(|c| c.resolve().ok());
-    match configured {
+    match own.or(configured) {
         Some(camera) => serde_json::json!({ "fx": camera.fx, "cx": camera.cx, "fx_source": "configured", "ttc_warning_s": ttc_warning_s }),
         None => {
             let hfov = app.config.camera.as_ref().map_or(darf_core::ranging::camera::DEFAULT_HFOV_DEG, |c| c.hfov_deg);
@@ -97,6 +98,7 @@ pub async fn live(
         Ok(ws) => ws,
         Err(e) => return ApiError::new(e.status(), "not_websocket", format!("the live feed needs a WebSocket upgrade: {}", e.body_text())).into_response(),
     };
+    let own = camera.status().spec.calibration();
     let mut frames = camera.live.subscribe();
     // Drop the camera itself: the feed must not keep a removed camera's state alive.
     drop(camera);
@@ -133,7 +135,7 @@ pub async fn live(
                 };
                 // The camera (a calibration file, maybe) is read once per frame size, not per frame.
                 if view_of.as_ref().is_none_or(|(w, _)| *w != width) {
-                    view_of = Some((width, view(&app, width).to_string()));
+                    view_of = Some((width, view(&app, own, width).to_string()));
                 }
                 let view_text = view_of.as_ref().map_or("null", |(_, v)| v.as_str());
                 let text = format!("{{\"type\":\"frame\",\"view\":{view_text},\"frame\":{}}}", frame.message);

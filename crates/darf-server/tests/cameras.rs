@@ -293,3 +293,27 @@ async fn a_camera_records_its_results_to_jsonl_and_mcap() {
     assert!(recorded.starts_with(magic) && recorded.ends_with(magic), "{} bytes, not a finished MCAP file", recorded.len());
     assert!(recorded.len() > 20_000 * lines.len(), "a picture per frame: {} bytes for {} frames", recorded.len(), lines.len());
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_camera_with_its_own_calibration_ranges_and_is_drawn_with_it() {
+    let server = Server::start(&[]);
+    let client = reqwest::Client::new();
+    let video = shared().join("data/video/test_video.mp4");
+    // The server has no camera of its own: without one, a camera ranges by the net's metres.
+    let spec = json!({ "id": "own", "uri": video, "loop": true, "camera": { "fx": 1000.0, "fy": 1000.0, "cx": 640.0, "cy": 360.0, "height_m": 1.3 } });
+    let r = client.post(server.url("/v1/cameras")).json(&spec).send().await.unwrap();
+    assert_eq!(r.status(), 201, "{}", r.text().await.unwrap());
+    let mut ws = connect(&server.ws_url("/v1/cameras/own/live"), None).await.expect("live feed");
+    let deadline = Instant::now() + Duration::from_secs(60);
+    let v = loop {
+        assert!(Instant::now() < deadline, "no frame on the live feed");
+        let Ok(Some(Ok(message))) = tokio::time::timeout(Duration::from_secs(30), ws.next()).await else { panic!("the feed ended") };
+        if let Message::Text(text) = message {
+            break serde_json::from_str::<Value>(&text).unwrap();
+        }
+    };
+    assert_eq!((v["view"]["fx"].as_f64(), v["view"]["cx"].as_f64()), (Some(1000.0), Some(640.0)), "drawn with its own camera: {v}");
+    let method = &v["frame"]["result"]["ranging"]["method"];
+    assert!(method.is_string() && method != "depth-metric", "ranged with its own camera: {method}");
+    assert_eq!(client.delete(server.url("/v1/cameras/own")).send().await.unwrap().status(), 204);
+}
