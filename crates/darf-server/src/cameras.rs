@@ -511,7 +511,7 @@ impl Delivery {
     }
 
     /// The frame's message (a result, or an error naming frame `index`), as the subscribers get it.
-    pub(crate) fn deliver(&mut self, index: u64, picture: Option<Arc<RgbImage>>, outcome: Result<darf_core::FrameResult, FrameError>) -> Arc<str> {
+    pub(crate) fn deliver(&mut self, index: u64, picture: Option<Arc<RgbImage>>, outcome: Result<darf_core::FrameResult, FrameError>) -> serde_json::Value {
         let (camera, id) = (&self.camera, &self.camera.id);
         let mut shown = None;
         let message = match outcome {
@@ -544,11 +544,11 @@ impl Delivery {
                 serde_json::json!({ "type": "error", "camera_id": id, "frame": index, "error": body.error, "detail": body.detail })
             }
         };
-        let message: Arc<str> = Arc::from(message.to_string());
+        let text: Arc<str> = Arc::from(message.to_string());
         if let Some(picture) = shown {
-            camera.live.send_replace(Some(Arc::new(LiveFrame::new(picture, Arc::clone(&message)))));
+            camera.live.send_replace(Some(Arc::new(LiveFrame::new(picture, Arc::clone(&text)))));
         }
-        let _ = camera.results.send(Arc::clone(&message));
+        let _ = camera.results.send(text);
         message
     }
 

@@ -304,8 +304,7 @@ impl Cluster {
                 }
             }
         }
-        let live = self.live_nodes().await;
-        let share = specs.len().div_ceil(live);
+        let share = specs.len().div_ceil(self.live_nodes().await);
         let owned = self.owned.lock().await.len();
         if owned > share {
             // One a round, so that the cluster settles without every node giving all back.
@@ -397,9 +396,14 @@ impl Cluster {
     }
 }
 
+/// The subject of a camera's results.
+pub(crate) fn results_subject(camera_id: &str) -> String {
+    format!("darf.v1.results.{camera_id}")
+}
+
 /// Publishes a pulled camera's results to its subject until the camera stops.
 async fn publish(feed: Feed, mut results: broadcast::Receiver<Arc<str>>, id: String) {
-    let subject = format!("darf.v1.results.{id}");
+    let subject = results_subject(&id);
     let mut seq = 0u64;
     loop {
         let text = match results.recv().await {
@@ -411,19 +415,16 @@ async fn publish(feed: Feed, mut results: broadcast::Receiver<Arc<str>>, id: Str
             Err(broadcast::error::RecvError::Closed) => break,
         };
         seq += 1;
-        let frame = serde_json::from_str::<serde_json::Value>(&text)
-            .ok()
-            .and_then(|m| m["result"]["frame"].as_u64().or(m["frame"].as_u64()))
-            .map_or_else(|| format!("e{seq}"), |f| f.to_string());
-        feed.publish(&subject, &format!("{id}:{}:{frame}", feed.tag.epoch), &text).await;
+        let Ok(message) = serde_json::from_str::<serde_json::Value>(&text) else { continue };
+        let frame = message["result"]["frame"].as_u64().or(message["frame"].as_u64()).map_or_else(|| format!("e{seq}"), |f| f.to_string());
+        feed.publish(&subject, &format!("{id}:{}:{frame}", feed.tag.epoch), message).await;
     }
 }
 
 impl Feed {
     /// Stores one result message on `subject`, with `node` and `lease` added and message id
     /// `msg_id`; `false` where JetStream did not take it.
-    pub(crate) async fn publish(&self, subject: &str, msg_id: &str, text: &str) -> bool {
-        let Ok(mut message) = serde_json::from_str::<serde_json::Value>(text) else { return false };
+    pub(crate) async fn publish(&self, subject: &str, msg_id: &str, mut message: serde_json::Value) -> bool {
         message["node"] = self.tag.node.clone().into();
         message["lease"] = self.tag.epoch.into();
         let mut headers = async_nats::HeaderMap::new();

@@ -126,9 +126,9 @@ pub(crate) async fn run(app: Arc<App>, camera: Arc<Camera>, spec: CameraSpec, re
     let name = format!("camera-{id}");
     let mut delivery = Delivery::new(Arc::clone(&camera), recording);
     let calibration = spec.calibration();
-    let results = format!("darf.v1.results.{id}");
+    let results = crate::cluster::results_subject(&id);
     let mut consumer = None;
-    let mut kept: std::collections::BTreeMap<u64, Arc<str>> = Default::default();
+    let mut kept: std::collections::BTreeMap<u64, serde_json::Value> = Default::default();
     while !camera.stopped() {
         let frames = match &consumer {
             Some(c) => c,
@@ -181,24 +181,24 @@ pub(crate) async fn run(app: Arc<App>, camera: Arc<Camera>, spec: CameraSpec, re
             let Ok(info) = message.info() else { continue };
             let (seq, stored_s) = (info.stream_sequence, info.published.unix_timestamp_nanos() as f64 / 1e9);
             let header = message.headers.as_ref().and_then(|h| h.get(TIMESTAMP_HEADER)).map(|v| v.as_str().to_owned());
-            let text = match kept.get(&seq) {
-                Some(text) => Arc::clone(text),
+            let result = match kept.get(&seq) {
+                Some(result) => result.clone(),
                 None => {
                     let outcome = process(&app, &schedule, source.id, &name, limits, message.payload.clone(), seq, header, stored_s, calibration).await;
                     let (picture, outcome) = match outcome {
                         Ok((picture, result)) => (Some(picture), Ok(result)),
                         Err(e) => (None, Err(e)),
                     };
-                    let text = delivery.deliver(seq, picture, outcome);
-                    kept.insert(seq, Arc::clone(&text));
+                    let result = delivery.deliver(seq, picture, outcome);
+                    kept.insert(seq, result.clone());
                     while kept.len() > KEPT_RESULTS {
                         kept.pop_first();
                     }
-                    text
+                    result
                 }
             };
             // The frame is done once its result is stored; until then it stays the cluster's.
-            if feed.publish(&results, &format!("{id}:push:{seq}"), &text).await {
+            if feed.publish(&results, &format!("{id}:push:{seq}"), result).await {
                 if let Err(e) = message.ack().await {
                     tracing::warn!(camera = id, frame = seq, "cannot acknowledge a pushed frame (it comes again): {e}");
                 }

@@ -86,12 +86,6 @@ async fn wait_owners(http: &reqwest::Client, server: &Server, within: Duration, 
     }
 }
 
-/// A node's resident memory, bytes.
-fn rss_bytes(pid: u32) -> u64 {
-    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap_or_default();
-    status.lines().find_map(|l| l.strip_prefix("VmRSS:")).and_then(|v| v.trim().trim_end_matches("kB").trim().parse::<u64>().ok()).unwrap_or(0) * 1024
-}
-
 /// A producer on a vehicle: frames on `darf.v1.frames.<camera>` at `fps`, each published until
 /// JetStream has stored it (the broker may be restarting), until `stop`. Returns the stream
 /// sequence of every frame stored.
@@ -171,7 +165,7 @@ async fn cameras_are_balanced_taken_over_and_handed_over_across_nodes() {
     let url = format!("nats://127.0.0.1:{port}");
     let node = |name: &str| Server::start(&["--nats", &url, "--node-id", name, "--lease-s", "3"]);
     let mut nodes: BTreeMap<String, Server> = ["n1", "n2", "n3"].into_iter().map(|n| (n.to_owned(), node(n))).collect();
-    let idle_rss: Vec<u64> = nodes.values().map(|n| rss_bytes(n.pid())).collect();
+    let idle_memory: Vec<f64> = nodes.values().map(Server::memory_mb).collect();
 
     // Every result the nodes publish, as the broker delivers it.
     let client = async_nats::connect(url.as_str()).await.expect("the test connects to NATS");
@@ -247,11 +241,10 @@ async fn cameras_are_balanced_taken_over_and_handed_over_across_nodes() {
         tokio::time::sleep(Duration::from_millis(200)).await;
     }
     tokio::time::sleep(Duration::from_secs(3)).await;
-    for ((name, server), idle) in nodes.iter().zip(&idle_rss) {
+    for ((name, server), idle) in nodes.iter().zip(&idle_memory) {
         let list: Vec<Value> = http.get(server.url("/v1/cameras")).send().await.unwrap().json().await.unwrap();
         let fps: f64 = list.iter().filter(|c| c["node"] == name.as_str()).map(|c| c["fps"].as_f64().unwrap_or(0.0)).sum();
-        let rss = rss_bytes(server.pid());
-        eprintln!("{name}: 2 cameras, {fps:.1} results/s, memory {} MiB (idle {} MiB)", rss >> 20, idle >> 20);
+        eprintln!("{name}: 2 cameras, {fps:.1} results/s, memory {:.0} MiB (idle {idle:.0} MiB)", server.memory_mb());
     }
 
     // kill -9 the pushed camera's node: its cameras run on the others within the lease and a margin.

@@ -146,8 +146,18 @@ impl Server {
 
     /// The process's peak resident memory so far (`VmHWM`), MB.
     pub fn peak_memory_mb(&self) -> f64 {
+        self.memory_field_mb("VmHWM")
+    }
+
+    /// The process's resident memory now (`VmRSS`), MB.
+    pub fn memory_mb(&self) -> f64 {
+        self.memory_field_mb("VmRSS")
+    }
+
+    /// A `kB` field of the process's `/proc/PID/status`, MB.
+    fn memory_field_mb(&self, field: &str) -> f64 {
         let status = std::fs::read_to_string(format!("/proc/{}/status", self.pid())).expect("/proc status");
-        let line = status.lines().find(|l| l.starts_with("VmHWM:")).expect("VmHWM");
+        let line = status.lines().find(|l| l.strip_prefix(field).is_some_and(|rest| rest.starts_with(':'))).unwrap_or_else(|| panic!("{field}"));
         let kb: f64 = line.split_whitespace().nth(1).and_then(|v| v.parse().ok()).expect("a number");
         kb / 1024.0
     }
