@@ -87,8 +87,12 @@ async fn wait_owners(http: &reqwest::Client, server: &Server, within: Duration, 
 }
 
 /// A producer on a vehicle: frames on `darf.v1.frames.<camera>` at `fps`, each published until
-/// JetStream has stored it (the broker may be restarting), until `stop`. Returns the stream
-/// sequence of every frame stored.
+/// JetStream has stored it (the broker may be restarting), until `stop`. Frame [`GARBAGE`] is
+/// not an image and frame [`BAD_TIME`] has a timestamp that is no number. Returns the stream
+/// sequence of every frame stored, in push order.
+const GARBAGE: usize = 5;
+const BAD_TIME: usize = 6;
+
 async fn push_frames(js: async_nats::jetstream::Context, camera: &str, fps: f64, stop: Arc<AtomicBool>) -> Vec<u64> {
     let frames = common::kitti_jpegs();
     let started = Instant::now();
@@ -100,11 +104,13 @@ async fn push_frames(js: async_nats::jetstream::Context, camera: &str, fps: f64,
         let due = started + Duration::from_secs_f64(n as f64 / fps);
         tokio::time::sleep(due.saturating_duration_since(Instant::now())).await;
         let mut headers = async_nats::HeaderMap::new();
-        headers.insert("Darf-Timestamp-Ms", format!("{:.1}", n as f64 * 1e3 / fps).as_str());
+        let time = if n == BAD_TIME { "soon".to_owned() } else { format!("{:.1}", n as f64 * 1e3 / fps) };
+        headers.insert("Darf-Timestamp-Ms", time.as_str());
+        let frame = if n == GARBAGE { &b"not a picture"[..] } else { &frame[..] };
         // The producer's retries are stored once.
         headers.insert("Nats-Msg-Id", format!("{camera}:{n}").as_str());
         loop {
-            let sent = js.publish_with_headers(format!("darf.v1.frames.{camera}"), headers.clone(), frame.clone().into()).await;
+            let sent = js.publish_with_headers(format!("darf.v1.frames.{camera}"), headers.clone(), frame.to_vec().into()).await;
             if let Ok(ack) = sent {
                 if let Ok(ack) = ack.await {
                     if !ack.duplicate {
@@ -353,6 +359,13 @@ async fn cameras_are_balanced_taken_over_and_handed_over_across_nodes() {
     assert!(lost.is_empty(), "pushed frames without a result: {lost:?}");
     assert!(twice.is_empty(), "pushed frames with more than one result: {twice:?}");
     assert_eq!(stored.len(), pushed.len(), "results for frames never pushed");
+    // A frame that is no picture and one whose time is no number get an error naming them; the
+    // camera goes on past both.
+    for (n, error) in [(GARBAGE, "bad_image"), (BAD_TIME, "bad_timestamp")] {
+        let m = messages.iter().find(|v| v["frame"].as_u64() == Some(pushed[n])).unwrap_or_else(|| panic!("no error result for frame {n}"));
+        assert_eq!((&m["type"], &m["error"]), (&Value::from("error"), &Value::from(error)), "{m}");
+    }
+    assert!(messages.iter().filter(|v| v["type"] == "result").count() >= pushed.len() - 2, "the camera went on past its bad frames");
     // Its own calibration went with it to every owner: ranged with a camera (the others,
     // without one, by the depth net's metres).
     let methods: BTreeSet<(String, String)> = messages
