@@ -71,11 +71,26 @@ pub struct NearnessScale {
 impl NearnessScale {
     /// The scale of a map's `values` of kind `kind` (a whole depth map, or one resampled).
     pub fn of(values: &[f32], kind: DepthKind) -> Self {
-        let (lo, hi) = values
-            .iter()
-            .map(|&v| Self::inverse(kind, v))
-            .filter(|v| v.is_finite())
-            .fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), v| (lo.min(v), hi.max(v)));
+        let (lo, hi) = match kind {
+            DepthKind::RelativeInverse => values
+                .iter()
+                .copied()
+                .filter(|v| v.is_finite())
+                .fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), v| (lo.min(v), hi.max(v))),
+            // `1 / max(v, 1e-3)` never grows with `v` and is never NaN (a NaN takes the floor),
+            // so its extremes are those of the clamped depth: two divisions, not one a pixel.
+            DepthKind::Metric => {
+                let (near, far) = values
+                    .iter()
+                    .map(|&v| v.max(1e-3))
+                    .fold((f32::INFINITY, f32::NEG_INFINITY), |(near, far), v| (near.min(v), far.max(v)));
+                if values.is_empty() {
+                    (f32::INFINITY, f32::NEG_INFINITY)
+                } else {
+                    (1.0 / far, 1.0 / near)
+                }
+            }
+        };
         let range = hi - lo;
         let range = if range.is_finite() && range > 0.0 { range } else { 0.0 };
         NearnessScale { kind, lo, range }
@@ -300,4 +315,27 @@ pub(crate) fn run_depth(
         return Err(Error::inference(model, format!("unexpected output shape {shape:?}")));
     }
     Ok((data, out_w))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn metric_extremes_match_the_inverse_of_every_pixel() {
+        let values = [4.0, 0.5, f32::NAN, 80.0, 0.0, -3.0, f32::INFINITY, 1e-4, 12.5];
+        for slice in [&values[..], &values[..1], &values[3..4], &values[6..7], &[][..]] {
+            let naive = slice
+                .iter()
+                .map(|&v| 1.0 / v.max(1e-3))
+                .filter(|v: &f32| v.is_finite())
+                .fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), v| (lo.min(v), hi.max(v)));
+            let range = naive.1 - naive.0;
+            let scale = NearnessScale::of(slice, DepthKind::Metric);
+            assert_eq!(scale.range, if range.is_finite() && range > 0.0 { range } else { 0.0 }, "{slice:?}");
+            if scale.range > 0.0 {
+                assert_eq!(scale.lo, naive.0, "{slice:?}");
+            }
+        }
+    }
 }

@@ -151,10 +151,13 @@ impl Camera {
 
     /// Depth along the optical axis of the road at pixel `(x, y)`; `None` at or above the horizon.
     pub fn ground_depth(&self, x: f64, y: f64) -> Option<f64> {
-        let n = self.road_normal();
-        let ray = [(x - self.cx) / self.fx, (y - self.cy) / self.fy, 1.0];
-        let along = n[0] * ray[0] + n[1] * ray[1] + n[2] * ray[2];
-        (along > 1e-9).then(|| self.height_m / along).filter(|z| z.is_finite())
+        self.ground().depth(x, y)
+    }
+
+    /// The road as this camera sees it, for the depth of many pixels: the road's normal is
+    /// computed once, not per pixel (a road-plane fit asks for about 30 000).
+    pub fn ground(&self) -> Ground {
+        Ground { normal: self.road_normal(), fx: self.fx, fy: self.fy, cx: self.cx, cy: self.cy, height_m: self.height_m }
     }
 
     /// Image row of the horizon in column `x`.
@@ -162,6 +165,27 @@ impl Camera {
         let n = self.road_normal();
         // n·((x−cx)/fx, (y−cy)/fy, 1) = 0, solved for y.
         self.cy - self.fy * (n[2] + n[0] * (x - self.cx) / self.fx) / n[1]
+    }
+}
+
+/// The road plane in one camera's pixels ([`Camera::ground`]).
+#[derive(Debug, Clone, Copy)]
+pub struct Ground {
+    normal: [f64; 3],
+    fx: f64,
+    fy: f64,
+    cx: f64,
+    cy: f64,
+    height_m: f64,
+}
+
+impl Ground {
+    /// Depth along the optical axis of the road at pixel `(x, y)`; `None` at or above the horizon.
+    pub fn depth(&self, x: f64, y: f64) -> Option<f64> {
+        let n = self.normal;
+        let ray = [(x - self.cx) / self.fx, (y - self.cy) / self.fy, 1.0];
+        let along = n[0] * ray[0] + n[1] * ray[1] + n[2] * ray[2];
+        (along > 1e-9).then(|| self.height_m / along).filter(|z| z.is_finite())
     }
 }
 

@@ -89,6 +89,7 @@ fn inverse_of(kind: DepthKind, value: f32) -> Option<f64> {
 /// Fits the scale (and, for relative inverse depth, the shift) of `depth` on road pixels outside `exclude`.
 pub fn fit_road_scale(depth: &DepthMap, camera: &Camera, exclude: &[BBox], config: &RoadFitConfig) -> RoadFit {
     let step = config.step_px.max(1);
+    let ground = camera.ground();
     let mut samples: Vec<(f64, f64)> = Vec::new(); // (q, ground depth)
     for y in (0..depth.height).step_by(step as usize) {
         for x in (0..depth.width).step_by(step as usize) {
@@ -96,7 +97,7 @@ pub fn fit_road_scale(depth: &DepthMap, camera: &Camera, exclude: &[BBox], confi
             if exclude.iter().any(|b| px >= b.x1 - 2.0 && px <= b.x2 + 2.0 && py >= b.y1 - 2.0 && py <= b.y2 + 2.0) {
                 continue;
             }
-            let Some(g) = camera.ground_depth(px as f64, py as f64) else { continue };
+            let Some(g) = ground.depth(px as f64, py as f64) else { continue };
             if g < config.min_ground_m || g > config.max_ground_m {
                 continue;
             }
@@ -121,7 +122,12 @@ pub fn fit_road_scale(depth: &DepthMap, camera: &Camera, exclude: &[BBox], confi
     }
     let tol = config.inlier_tolerance;
     let residual = |(a, b): (f64, f64), (q, g): (f64, f64)| (a * q + b) * g - 1.0;
-    let count = |model: (f64, f64)| samples.iter().filter(|&&s| residual(model, s).abs() <= tol).count();
+    let exact_count = |model: (f64, f64)| samples.iter().filter(|&&s| residual(model, s).abs() <= tol).count();
+    let scale_only = (!with_shift && tol < 1.0).then(|| ScaleInliers::new(&samples));
+    let count = |model: (f64, f64)| match &scale_only {
+        Some(inliers) => inliers.count(model.0, tol, |s| residual(model, s).abs() <= tol),
+        None => exact_count(model),
+    };
 
     // Deterministic hypotheses: a fixed-seed generator picks the samples.
     let mut state = 0x9E37_79B9_7F4A_7C15u64;
@@ -186,6 +192,40 @@ pub fn fit_road_scale(depth: &DepthMap, camera: &Camera, exclude: &[BBox], confi
 }
 
 /// Least squares of `(α·q + β)·g = 1` (β fixed at 0 without shift).
+/// The samples ordered by `q·g`, to count a scale hypothesis's inliers without a pass over
+/// all of them: with no shift, `|α·q·g − 1| ≤ tol` holds where `q·g` lies in
+/// `[(1 − tol) / α, (1 + tol) / α]`. Only the samples within rounding of that interval's ends
+/// are checked one by one, so the count is the one a pass over all would give.
+struct ScaleInliers {
+    /// `(q·g, sample)`, by `q·g`.
+    sorted: Vec<(f64, (f64, f64))>,
+}
+
+impl ScaleInliers {
+    /// Far more than the rounding of `(α·q)·g` against `α·(q·g)` (a few ulps).
+    const MARGIN: f64 = 1e-9;
+
+    fn new(samples: &[(f64, f64)]) -> Self {
+        let mut sorted: Vec<(f64, (f64, f64))> = samples.iter().map(|&(q, g)| (q * g, (q, g))).collect();
+        sorted.sort_by(|a, b| a.0.total_cmp(&b.0));
+        ScaleInliers { sorted }
+    }
+
+    /// How many samples `is_inlier` (the exact test for scale `alpha`, tolerance `tol < 1`) accepts.
+    fn count(&self, alpha: f64, tol: f64, is_inlier: impl Fn((f64, f64)) -> bool) -> usize {
+        let first_at_least = |r: f64| self.sorted.partition_point(|s| s.0 < r);
+        let first_above = |r: f64| self.sorted.partition_point(|s| s.0 <= r);
+        let (lo, hi) = ((1.0 - tol) / alpha, (1.0 + tol) / alpha);
+        let (a, b) = (first_at_least(lo * (1.0 - Self::MARGIN)), first_above(lo * (1.0 + Self::MARGIN)));
+        let (c, d) = (first_at_least(hi * (1.0 - Self::MARGIN)), first_above(hi * (1.0 + Self::MARGIN)));
+        if !(a <= b && b <= c && c <= d) {
+            return self.sorted.iter().filter(|s| is_inlier(s.1)).count();
+        }
+        let edge = |range: std::ops::Range<usize>| self.sorted[range].iter().filter(|s| is_inlier(s.1)).count();
+        edge(a..b) + (c - b) + edge(c..d)
+    }
+}
+
 fn least_squares(samples: &[(f64, f64)], with_shift: bool) -> Option<(f64, f64)> {
     if samples.len() < 2 {
         return None;
@@ -203,6 +243,29 @@ fn least_squares(samples: &[(f64, f64)], with_shift: bool) -> Option<(f64, f64)>
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn scale_inliers_count_as_a_pass_over_every_sample_would() {
+        // Samples spread over three decades, some exactly on an interval's end.
+        let mut state = 0x2545_F491_4F6C_DD1Du64;
+        let mut uniform = move || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            (state >> 11) as f64 / (1u64 << 53) as f64
+        };
+        let mut samples: Vec<(f64, f64)> = (0..5000).map(|_| (0.01 + uniform(), 1.0 + 60.0 * uniform())).collect();
+        samples.push((0.0, 5.0));
+        let tol = 0.08;
+        let inliers = ScaleInliers::new(&samples);
+        for k in (0..samples.len()).step_by(37).chain([samples.len() - 1]) {
+            let (q, g) = samples[k];
+            for alpha in [1.0 / (q * g).max(1e-6), (1.0 + tol) / (q * g).max(1e-6), 0.37, 1e-9, 1e9] {
+                let exact = |(q, g): (f64, f64)| ((alpha * q + 0.0) * g - 1.0).abs() <= tol;
+                assert_eq!(inliers.count(alpha, tol, exact), samples.iter().filter(|&&s| exact(s)).count(), "alpha {alpha}");
+            }
+        }
+    }
 
     fn camera() -> Camera {
         Camera { fx: 720.0, fy: 720.0, cx: 620.0, cy: 180.0, height_m: 1.65, pitch: 0.0, roll: 0.0 }
