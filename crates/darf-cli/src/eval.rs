@@ -10,7 +10,7 @@ use anyhow::{bail, ensure, Context, Result};
 use darf_core::ranging::camera::Camera;
 use darf_core::eval::{evaluate_kitti, track_frames, EvalOptions};
 use darf_core::eval::kitti::{read_track_labels, Dataset};
-use darf_core::eval::mot::{evaluate_tracking, TrackingEvalOptions};
+use darf_core::eval::mot::{evaluate_tracking, paired, TrackingEvalOptions};
 use darf_core::Pipeline;
 
 use darf_core::args::ModelArgs;
@@ -29,7 +29,19 @@ enum Target {
     Kitti(CommonArgs),
     /// A KITTI tracking sequence: video.mp4, label_02/NNNN.txt, calib/NNNN.txt. Scores the
     /// tracker (MOTA, IDF1, ID switches), its distances and its closing speeds.
-    KittiTracking(CommonArgs),
+    KittiTracking(TrackingArgs),
+}
+
+#[derive(Debug, clap::Args)]
+struct TrackingArgs {
+    #[command(flatten)]
+    common: CommonArgs,
+
+    /// Run the sequence a second time under this schedule (e.g. every-frame) and report it
+    /// beside the first, with both runs' distance and closing-speed errors on the labelled
+    /// objects both matched.
+    #[arg(long, value_name = "MODE")]
+    compare: Option<darf_core::schedule::ScheduleMode>,
 }
 
 #[derive(Debug, clap::Args)]
@@ -137,21 +149,41 @@ impl Sequence {
     }
 }
 
-fn kitti_tracking(args: CommonArgs) -> Result<std::process::ExitCode> {
-    let mut config = args.models.config()?;
+fn kitti_tracking(args: TrackingArgs) -> Result<std::process::ExitCode> {
+    let common = &args.common;
+    let mut config = common.models.config()?;
     ensure!(config.tracker.enabled, "eval kitti-tracking scores the tracker: with --no-track (or tracker.enabled = false) there is nothing to evaluate");
-    let sequence = Sequence::find(&args.dir)?;
+    let sequence = Sequence::find(&common.dir)?;
     let labels = read_track_labels(&sequence.labels)?;
     // The sequence's own camera, so that ground-plane and fused ranging work.
-    let camera = Camera::from_kitti_calib(&sequence.calib, camera_height(&args, &config))?;
+    let camera = Camera::from_kitti_calib(&sequence.calib, camera_height(common, &config))?;
     config.camera = None;
 
+    let mut report = score_sequence(common, &config, &sequence, &labels, &camera)?;
+    if let Some(mode) = args.compare {
+        let mut other = config.clone();
+        other.schedule.mode = mode;
+        let other = score_sequence(common, &other, &sequence, &labels, &camera)?;
+        report.compare = Some(Box::new(Comparison { paired: paired(&report.accuracy, &other.accuracy), report: other }));
+    }
+    print_report(common.json, &report, || report.table())?;
+    Ok(std::process::ExitCode::SUCCESS)
+}
+
+/// One run of the configured pipeline over the sequence, scored.
+fn score_sequence(
+    args: &CommonArgs,
+    config: &darf_core::Config,
+    sequence: &Sequence,
+    labels: &[darf_core::eval::kitti::TrackLabel],
+    camera: &Camera,
+) -> Result<TrackingCostReport> {
     let video = sequence.video.to_string_lossy().into_owned();
     let selection = Selection { start: args.start, every: 1, max: args.max_frames.map(|n| n as u64) };
     let (info, items) = source::open(&video, selection, Duration::from_secs(10), Arc::new(AtomicBool::new(false)))?;
-    let mut pipeline = Pipeline::new(&config).context("loading models")?;
+    let mut pipeline = Pipeline::new(config).context("loading models")?;
     if !args.self_calibrate {
-        pipeline.set_camera(Some(camera))?;
+        pipeline.set_camera(Some(camera.clone()))?;
     }
     // One untimed pass of both networks, so that their first-run set-up is in no timing; the
     // video's focal length (a container tag) holds for all its frames.
@@ -197,9 +229,9 @@ fn kitti_tracking(args: CommonArgs) -> Result<std::process::ExitCode> {
     if let Some(note) = &broke_off {
         eprintln!("warning: {video}: {note}");
     }
-    let accuracy = evaluate_tracking(&labels, tracked, &TrackingEvalOptions::default());
+    let accuracy = evaluate_tracking(labels, tracked, &TrackingEvalOptions::default());
     let detector_ms = run.detector_ms_per_frame.unwrap_or(f64::NAN);
-    let report = TrackingCostReport {
+    Ok(TrackingCostReport {
         schedule: stream.scheduler().mode().as_str(),
         depth_beside: stream.depth_beside(),
         ms_per_frame: run.ms_per_frame,
@@ -210,12 +242,19 @@ fn kitti_tracking(args: CommonArgs) -> Result<std::process::ExitCode> {
         depth_ms_per_frame: run.depth_ms_per_frame,
         depth_ratio: run.depth_ms_per_frame / detector_ms,
         runs: run.counts,
-        camera: stream.camera_estimate().cloned().map(|estimate| darf_core::eval::CameraCheck::new(estimate, &camera)),
+        camera: stream.camera_estimate().cloned().map(|estimate| darf_core::eval::CameraCheck::new(estimate, camera)),
         broke_off,
         accuracy,
-    };
-    print_report(args.json, &report, || report.table())?;
-    Ok(std::process::ExitCode::SUCCESS)
+        compare: None,
+    })
+}
+
+/// `--compare`: the second run, and both runs on the objects both matched.
+#[derive(Debug, serde::Serialize)]
+struct Comparison {
+    /// `[this run, the compared one]` on the labelled objects both matched.
+    paired: darf_core::eval::mot::PairedScores,
+    report: TrackingCostReport,
 }
 
 /// `eval kitti-tracking`'s report: the tracking accuracy, and what the configured pipeline cost
@@ -248,12 +287,14 @@ struct TrackingCostReport {
     broke_off: Option<String>,
     #[serde(flatten)]
     accuracy: darf_core::eval::mot::TrackingReport,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    compare: Option<Box<Comparison>>,
 }
 
 impl TrackingCostReport {
     fn table(&self) -> String {
         let r = &self.runs;
-        format!(
+        let mut out = format!(
             "{}schedule {}: {:.1} ms per frame against {:.1} ms for the detector alone: cost_ratio {:.3} (depth {:.1} ms per frame, {:.2}× the detector)\n\
              runs over {} frames: depth {}{}, detector on the full frame {}, on crops {}, none {} ({} picture jumps); a frame's result took {:.1} ms at the 95th percentile, {:.1} ms at most\n",
             self.accuracy.table(),
@@ -272,6 +313,25 @@ impl TrackingCostReport {
             r.jumps,
             self.p95_frame_wall_ms,
             self.max_frame_wall_ms,
-        )
+        );
+        if let Some(c) = &self.compare {
+            let pct = |v: Option<f64>| v.map_or("–".to_owned(), |v| format!("{:.1} %", v * 100.0));
+            let mps = |v: Option<f64>| v.map_or("–".to_owned(), |v| format!("{v:.2} m/s"));
+            let (p, other) = (&c.paired, c.report.schedule);
+            out.push_str(&format!(
+                "\ncompared with schedule {other}:\n{}on the {} objects both matched, smoothed distance error {} ({}) against {} ({other}), per-frame {} against {}; closing speed on {}: {} against {}\n",
+                c.report.table(),
+                p.n_distance_samples,
+                pct(p.distance_abs_rel_median_smoothed[0]),
+                self.schedule,
+                pct(p.distance_abs_rel_median_smoothed[1]),
+                pct(p.distance_abs_rel_median_raw[0]),
+                pct(p.distance_abs_rel_median_raw[1]),
+                p.n_speed_samples,
+                mps(p.closing_speed_mae_mps[0]),
+                mps(p.closing_speed_mae_mps[1]),
+            ));
+        }
+        out
     }
 }

@@ -222,6 +222,7 @@ async fn cameras_are_balanced_taken_over_and_handed_over_across_nodes() {
     let js = async_nats::jetstream::new(client.clone());
     let stop_pushing = Arc::new(AtomicBool::new(false));
     let pusher = tokio::spawn(push_frames(js.clone(), "push1", 2.0, Arc::clone(&stop_pushing)));
+    let push_started = Instant::now();
     let balanced = wait_owners(&http, &nodes["n2"], Duration::from_secs(30), "2–2–2", |o| {
         o.len() == 6 && per_node(o).values().all(|&n| n == 2) && per_node(o).len() == 3
     })
@@ -337,6 +338,8 @@ async fn cameras_are_balanced_taken_over_and_handed_over_across_nodes() {
     // Every pushed frame has exactly one stored result, across the kill, the hand-over and the
     // broker's restart.
     tokio::time::sleep(Duration::from_secs(2)).await;
+    // However fast the steps above went, the producer's frames span them all: 16 s at 2 fps.
+    tokio::time::sleep(Duration::from_secs(16).saturating_sub(push_started.elapsed())).await;
     stop_pushing.store(true, Ordering::SeqCst);
     let pushed = pusher.await.expect("the producer");
     // The frames that waited while six cameras shared one node's worker are worked off alone.

@@ -168,6 +168,50 @@ pub struct TrackingReport {
     pub near_gt_objects: usize,
     /// …and the share of them matched.
     pub near_recall: Option<f64>,
+    /// Each score behind the distance and closing-speed medians, by labelled object, for
+    /// comparing two runs on the objects both matched ([`paired`]).
+    #[serde(skip)]
+    pub samples: Samples,
+}
+
+/// The scores of a [`TrackingReport`], each keyed by `(frame, labelled track id)`.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Samples {
+    /// `|d − Z| / Z` of the per-frame and the smoothed distance.
+    pub distance_rel: Vec<((u64, i64), (f64, f64))>,
+    /// `|v − v_gt|`, m/s.
+    pub speed_err: Vec<((u64, i64), f64)>,
+}
+
+/// Two runs' distance and closing-speed errors on the labelled objects both matched (the
+/// medians of their reports are over the objects each one matched: a run that keeps more of
+/// the hard objects scores worse there for it).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PairedScores {
+    pub n_distance_samples: usize,
+    /// `[this run, the other]`: medians of `|d − Z| / Z` of the per-frame distance…
+    pub distance_abs_rel_median_raw: [Option<f64>; 2],
+    /// …and of the smoothed one.
+    pub distance_abs_rel_median_smoothed: [Option<f64>; 2],
+    pub n_speed_samples: usize,
+    /// Medians of `|v − v_gt|`, m/s.
+    pub closing_speed_mae_mps: [Option<f64>; 2],
+}
+
+/// `a`'s and `b`'s scores on the objects both have a score for.
+pub fn paired(a: &TrackingReport, b: &TrackingReport) -> PairedScores {
+    let distances: HashMap<(u64, i64), (f64, f64)> = b.samples.distance_rel.iter().copied().collect();
+    let speeds: HashMap<(u64, i64), f64> = b.samples.speed_err.iter().copied().collect();
+    let both_d: Vec<((f64, f64), (f64, f64))> =
+        a.samples.distance_rel.iter().filter_map(|(k, da)| Some((*da, *distances.get(k)?))).collect();
+    let both_v: Vec<(f64, f64)> = a.samples.speed_err.iter().filter_map(|(k, va)| Some((*va, *speeds.get(k)?))).collect();
+    PairedScores {
+        n_distance_samples: both_d.len(),
+        distance_abs_rel_median_raw: [median(both_d.iter().map(|d| d.0 .0).collect()), median(both_d.iter().map(|d| d.1 .0).collect())],
+        distance_abs_rel_median_smoothed: [median(both_d.iter().map(|d| d.0 .1).collect()), median(both_d.iter().map(|d| d.1 .1).collect())],
+        n_speed_samples: both_v.len(),
+        closing_speed_mae_mps: [median(both_v.iter().map(|v| v.0).collect()), median(both_v.iter().map(|v| v.1).collect())],
+    }
 }
 
 /// Whether a prediction of detector class `detector` may match a label of KITTI class `kitti`.
@@ -253,7 +297,7 @@ pub fn evaluate_tracking(labels: &[TrackLabel], frames: &[TrackedFrame], options
     // track's scored objects.
     let mut co_occurrence: HashMap<(i64, u64), i64> = HashMap::new();
     let mut pred_objects: BTreeMap<u64, i64> = BTreeMap::new();
-    let (mut distance_rel, mut speed_err): (Vec<(f64, f64)>, Vec<f64>) = (Vec::new(), Vec::new());
+    let mut samples = Samples::default();
 
     for frame in &order {
         let frame_labels = by_frame.get(&frame.frame).map_or(&[][..], Vec::as_slice);
@@ -313,12 +357,12 @@ pub fn evaluate_tracking(labels: &[TrackLabel], frames: &[TrackedFrame], options
             let z = f64::from(l.z());
             if let (Some(raw), Some(smooth)) = (o.distance_raw_m, o.distance_m) {
                 if z > 0.0 {
-                    distance_rel.push(((f64::from(raw) - z).abs() / z, (f64::from(smooth) - z).abs() / z));
+                    samples.distance_rel.push(((frame.frame, l.track_id), ((f64::from(raw) - z).abs() / z, (f64::from(smooth) - z).abs() / z)));
                 }
             }
             if let Some(v) = o.closing_speed_mps.filter(|v| v.is_finite() && l.z() <= options.max_speed_range_m) {
                 if let Some(v_gt) = time_of.get(&frame.frame).and_then(|&t| gt_closing_speed(track_z.get(&l.track_id)?, t, options)) {
-                    speed_err.push((f64::from(v) - v_gt).abs());
+                    samples.speed_err.push(((frame.frame, l.track_id), (f64::from(v) - v_gt).abs()));
                 }
             }
         }
@@ -376,8 +420,8 @@ pub fn evaluate_tracking(labels: &[TrackLabel], frames: &[TrackedFrame], options
     let (idfp, idfn) = (n_pred - idtp, gt_objects as i64 - idtp);
     let id_den = 2 * idtp + idfp + idfn;
 
-    let n_distance_samples = distance_rel.len();
-    let (raw, smoothed): (Vec<f64>, Vec<f64>) = distance_rel.into_iter().unzip();
+    let n_distance_samples = samples.distance_rel.len();
+    let (raw, smoothed): (Vec<f64>, Vec<f64>) = samples.distance_rel.iter().map(|(_, d)| *d).unzip();
     TrackingReport {
         frames: order.len(),
         mota: (gt_objects > 0).then(|| 1.0 - (fn_ + fp + idsw) as f64 / gt_objects as f64),
@@ -385,8 +429,8 @@ pub fn evaluate_tracking(labels: &[TrackLabel], frames: &[TrackedFrame], options
         id_switches: idsw,
         distance_abs_rel_median_raw: median(raw),
         distance_abs_rel_median_smoothed: median(smoothed),
-        n_speed_samples: speed_err.len(),
-        closing_speed_mae_mps: median(speed_err),
+        n_speed_samples: samples.speed_err.len(),
+        closing_speed_mae_mps: median(samples.speed_err.iter().map(|(_, e)| *e).collect()),
         n_distance_samples,
         fragmentations,
         gt_objects,
@@ -400,6 +444,7 @@ pub fn evaluate_tracking(labels: &[TrackLabel], frames: &[TrackedFrame], options
         recall: ratio(tp, gt_objects),
         near_gt_objects: near_gt,
         near_recall: ratio(near_tp, near_gt),
+        samples,
     }
 }
 
@@ -620,6 +665,25 @@ mod tests {
         assert!((r.distance_abs_rel_median_raw.unwrap() - 0.1).abs() < 1e-6);
         assert!(r.distance_abs_rel_median_smoothed.unwrap().abs() < 1e-6);
         assert_eq!(r.closing_speed_mae_mps, None);
+    }
+
+    #[test]
+    fn paired_scores_are_over_the_objects_both_runs_matched() {
+        // Run a matches the car on all four frames, 10 % off on the fourth only; run b misses
+        // the fourth and is 2 % off on the others. Alone, a's median is 0 and b's 2 %; on the
+        // three frames both matched, 0 against 2 %.
+        let labels: Vec<TrackLabel> = (0..4).map(|f| label(f, 0, "Car", A, 10.0)).collect();
+        let ranged = |z: f32| TrackedObject { distance_raw_m: Some(z), distance_m: Some(z), ..obj(7, "car", A) };
+        let a = eval(&labels, &frames(4, |f| vec![ranged(if f == 3 { 11.0 } else { 10.0 })]));
+        let b = eval(&labels, &frames(4, |f| if f == 3 { vec![] } else { vec![ranged(10.2)] }));
+        let p = paired(&a, &b);
+        assert_eq!(p.n_distance_samples, 3);
+        let [pa, pb] = p.distance_abs_rel_median_smoothed;
+        assert!(pa.unwrap().abs() < 1e-6 && (pb.unwrap() - 0.02).abs() < 1e-6, "{p:?}");
+        assert_eq!(p.n_speed_samples, 0);
+        assert_eq!(p.closing_speed_mae_mps, [None, None]);
+        // Against itself, every sample pairs.
+        assert_eq!(paired(&a, &a).n_distance_samples, a.n_distance_samples);
     }
 
     #[test]

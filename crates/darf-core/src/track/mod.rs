@@ -391,6 +391,10 @@ struct Track {
     sizes: std::collections::VecDeque<SizeReading>,
     /// The centre offset of the latest measured distance, m.
     offset_m: f64,
+    /// Relative sigma of the size constant that carried the readings since the last measured
+    /// distance, 0 when none did: those readings all share its error, so the next measured
+    /// distance is gated and weighed against a prediction that holds it.
+    carried_rel: f32,
     /// Not looked for this frame: neither hit nor missed.
     coasting: bool,
     /// The latest matched detection's box.
@@ -437,6 +441,7 @@ impl Track {
             confidence: det.confidence,
             sizes: std::collections::VecDeque::with_capacity(SIZE_READINGS),
             offset_m: 0.0,
+            carried_rel: 0.0,
             coasting: false,
             last_box: det.bbox,
             last_horizon: det.horizon,
@@ -521,6 +526,15 @@ impl Track {
     /// A distance measured `ago_s` seconds before the track's time into the range filter, which
     /// starts afresh where it had only priors.
     fn measure(&mut self, z: f32, sigma: f32, gate: f32, ago_s: f64) {
+        if let Some(range) = self.range.as_mut().filter(|_| self.carried_rel > 0.0) {
+            range.widen(self.carried_rel);
+        }
+        self.carried_rel = 0.0;
+        self.take(z, sigma, gate, ago_s);
+    }
+
+    /// A reading into the range filter: measured, carried or a prior's.
+    fn take(&mut self, z: f32, sigma: f32, gate: f32, ago_s: f64) {
         match &mut self.range {
             Some(range) if !self.range_prior => range.update_ago(z, sigma, gate, ago_s),
             _ => {
@@ -549,16 +563,17 @@ impl Track {
         self.kf.update(&det.bbox);
         let measured = det.distance_m.filter(|z| z.is_finite() && *z > 0.0);
         let scaled = if measured.is_none() { self.scaled_distance(det, config) } else { None };
-        let reading = match (measured, scaled) {
-            (Some(z), _) => Some((z, config.range_sigma_rel)),
-            (None, scaled) => scaled,
-        };
-        let prior = match reading {
-            Some((z, sigma)) => {
-                self.measure(z, sigma, config.range_gate_sigma, 0.0);
+        let prior = match (measured, scaled) {
+            (Some(z), _) => {
+                self.measure(z, config.range_sigma_rel, config.range_gate_sigma, 0.0);
                 None
             }
-            None => self.take_prior(det),
+            (None, Some((z, sigma))) => {
+                self.take(z, sigma, config.range_gate_sigma, 0.0);
+                self.carried_rel = config.range_sigma_rel / (self.sizes.len().max(1) as f32).sqrt();
+                None
+            }
+            (None, None) => self.take_prior(det),
         };
         if measured.is_some() {
             let filtered = self.kf.bbox();
@@ -1064,6 +1079,29 @@ mod tests {
         // carries the track.
         let tracker_range = tracker.tracks[0].range.as_ref().unwrap().distance() as f32;
         assert!((tracker_range / (30.0 - 4.0 * 1.9) - 1.0).abs() < 0.02);
+    }
+
+    #[test]
+    fn a_measured_distance_is_not_gated_out_by_readings_its_predecessor_carried() {
+        // Ranged on every 8th frame; the first reading is 20 % short (a box an occluder cuts),
+        // and the box's scale carries that error over the frames between. Those readings share
+        // one error, so the next, true reading is not an outlier against them: the filter takes
+        // it at once, as it would if the readings in between had not been there.
+        let mut tracker = Tracker::new(TrackerConfig::default());
+        for k in 0..=8 {
+            let t = k as f64 / FPS;
+            let z = 30.0 - 4.0 * t as f32;
+            let reading = match k {
+                0 => Some(0.8 * z),
+                8 => Some(z),
+                _ => None,
+            };
+            let info = tracker.update(t, &[TrackInput { distance_m: reading, ..ahead(z, false) }])[0];
+            if k == 8 {
+                let got = info.expect("tracked").distance_m.expect("ranged");
+                assert!((got / z - 1.0).abs() < 0.1, "{got} vs {z}: the true reading was skipped");
+            }
+        }
     }
 
     #[test]

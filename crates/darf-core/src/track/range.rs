@@ -107,6 +107,15 @@ impl RangeFilter {
         }
     }
 
+    /// Adds `(rel · Z)²` to the distance's variance: an error the filter's readings shared, which
+    /// its covariance, built as if each reading erred on its own, does not hold.
+    pub(super) fn widen(&mut self, rel: f32) {
+        let extra = (f64::from(rel) * self.x[0]).powi(2);
+        if extra.is_finite() {
+            self.p[(0, 0)] += extra;
+        }
+    }
+
     /// Smoothed distance, m.
     pub(super) fn distance(&self) -> f64 {
         self.x[0]
