@@ -178,7 +178,7 @@ fn an_object_that_appears_close_between_keyframes_is_detected_within_one_frame()
 #[test]
 fn eval_and_bench_report_the_cost_ratio() {
     let sequence = shared().join("data/kitti_tracking/0000");
-    let out = darf_sub(&["eval", "kitti-tracking"], &[sequence.to_str().unwrap(), "--json", "-q", "--max-frames", "60"]);
+    let out = darf_sub(&["eval", "kitti-tracking"], &[sequence.to_str().unwrap(), "--json", "-q", "--max-frames", "60", "--compare", "every-frame"]);
     assert!(out.status.success(), "{}", stderr(&out));
     let v: Value = serde_json::from_slice(&out.stdout).unwrap();
     let f = |key: &str| v[key].as_f64().unwrap_or_else(|| panic!("{key} is not a number in {v}"));
@@ -188,6 +188,17 @@ fn eval_and_bench_report_the_cost_ratio() {
     assert_eq!(v["schedule"], "adaptive");
     assert!(v["runs"]["depth"].as_u64().unwrap() < 60 && v["runs"]["frames"] == 60, "{v}");
     eprintln!("eval kitti-tracking, 60 frames, adaptive: cost_ratio {:.3}", f("cost_ratio"));
+    // --compare: the every-frame run beside it, and both on the objects both matched.
+    let other = &v["compare"]["report"];
+    assert_eq!(other["schedule"], "every-frame", "{v}");
+    assert_eq!(other["runs"]["depth"], 60, "{other}");
+    let paired = &v["compare"]["paired"];
+    let n = paired["n_distance_samples"].as_u64().unwrap();
+    let fewest = v["n_distance_samples"].as_u64().unwrap().min(other["n_distance_samples"].as_u64().unwrap());
+    assert!(n > 0 && n <= fewest, "{paired} against {fewest}");
+    for side in paired["distance_abs_rel_median_smoothed"].as_array().unwrap() {
+        assert!(side.as_f64().is_some_and(|e| (0.0..0.5).contains(&e)), "{paired}");
+    }
 
     let video = shared().join("data/video/test_video.mp4");
     let out = darf_sub(&["bench"], &[video.to_str().unwrap(), "--runs", "1", "--max-frames", "20", "--json"]);
