@@ -524,7 +524,8 @@ impl Track {
     }
 
     /// A distance measured `ago_s` seconds before the track's time into the range filter, which
-    /// starts afresh where it had only priors.
+    /// starts afresh where it had only priors; after readings the size constant carried, the
+    /// filter's distance first gets back the error they shared.
     fn measure(&mut self, z: f32, sigma: f32, gate: f32, ago_s: f64) {
         if let Some(range) = self.range.as_mut().filter(|_| self.carried_rel > 0.0) {
             range.widen(self.carried_rel);
