@@ -8,7 +8,7 @@ mod common;
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::Path;
 use std::process::{Child, Command, Stdio};
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
@@ -93,7 +93,7 @@ async fn wait_owners(http: &reqwest::Client, server: &Server, within: Duration, 
 const GARBAGE: usize = 5;
 const BAD_TIME: usize = 6;
 
-async fn push_frames(js: async_nats::jetstream::Context, camera: &str, fps: f64, stop: Arc<AtomicBool>) -> Vec<u64> {
+async fn push_frames(js: async_nats::jetstream::Context, camera: &str, fps: f64, stop: Arc<AtomicBool>, count: Arc<AtomicUsize>) -> Vec<u64> {
     let frames = common::kitti_jpegs();
     let started = Instant::now();
     let mut stored = Vec::new();
@@ -115,6 +115,7 @@ async fn push_frames(js: async_nats::jetstream::Context, camera: &str, fps: f64,
                 if let Ok(ack) = ack.await {
                     if !ack.duplicate {
                         stored.push(ack.sequence);
+                        count.fetch_add(1, Ordering::SeqCst);
                     }
                     break;
                 }
@@ -221,8 +222,8 @@ async fn cameras_are_balanced_taken_over_and_handed_over_across_nodes() {
     // The producer pushes from the start, through the failovers and the broker's restart.
     let js = async_nats::jetstream::new(client.clone());
     let stop_pushing = Arc::new(AtomicBool::new(false));
-    let pusher = tokio::spawn(push_frames(js.clone(), "push1", 2.0, Arc::clone(&stop_pushing)));
-    let push_started = Instant::now();
+    let pushed_count = Arc::new(AtomicUsize::new(0));
+    let pusher = tokio::spawn(push_frames(js.clone(), "push1", 2.0, Arc::clone(&stop_pushing), Arc::clone(&pushed_count)));
     let balanced = wait_owners(&http, &nodes["n2"], Duration::from_secs(30), "2–2–2", |o| {
         o.len() == 6 && per_node(o).values().all(|&n| n == 2) && per_node(o).len() == 3
     })
@@ -338,8 +339,11 @@ async fn cameras_are_balanced_taken_over_and_handed_over_across_nodes() {
     // Every pushed frame has exactly one stored result, across the kill, the hand-over and the
     // broker's restart.
     tokio::time::sleep(Duration::from_secs(2)).await;
-    // However fast the steps above went, the producer's frames span them all: 16 s at 2 fps.
-    tokio::time::sleep(Duration::from_secs(16).saturating_sub(push_started.elapsed())).await;
+    // However fast the steps above went, the producer's frames span them all: more than 30.
+    let deadline = Instant::now() + Duration::from_secs(30);
+    while pushed_count.load(Ordering::SeqCst) <= 30 && Instant::now() < deadline {
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
     stop_pushing.store(true, Ordering::SeqCst);
     let pushed = pusher.await.expect("the producer");
     // The frames that waited while six cameras shared one node's worker are worked off alone.
