@@ -391,10 +391,10 @@ struct Track {
     sizes: std::collections::VecDeque<SizeReading>,
     /// The centre offset of the latest measured distance, m.
     offset_m: f64,
-    /// Relative sigma of the size constant that carried the readings since the last measured
-    /// distance, 0 when none did: those readings all share its error, so the next measured
-    /// distance is gated and weighed against a prediction that holds it.
-    carried_rel: f32,
+    /// The size constant carried readings since the last measured distance: those readings all
+    /// share its error ([`Track::constant_sigma_rel`]), so the next measured distance is gated
+    /// and weighed against a prediction that holds it.
+    carried: bool,
     /// Not looked for this frame: neither hit nor missed.
     coasting: bool,
     /// The latest matched detection's box.
@@ -441,7 +441,7 @@ impl Track {
             confidence: det.confidence,
             sizes: std::collections::VecDeque::with_capacity(SIZE_READINGS),
             offset_m: 0.0,
-            carried_rel: 0.0,
+            carried: false,
             coasting: false,
             last_box: det.bbox,
             last_horizon: det.horizon,
@@ -502,9 +502,14 @@ impl Track {
         };
         let (z, jitter) = by_scale.or_else(by_ground)?;
         let z = (z + self.offset_m) as f32;
-        let n = self.sizes.len() as f32;
-        let sigma = (jitter.powi(2) + config.range_sigma_rel.powi(2) / n).sqrt();
+        let sigma = jitter.hypot(self.constant_sigma_rel(config));
         (z.is_finite() && z > 0.0).then_some((z, sigma))
+    }
+
+    /// Relative sigma of the size constant: one measured distance's, shrinking with the
+    /// readings behind the median.
+    fn constant_sigma_rel(&self, config: &TrackerConfig) -> f32 {
+        config.range_sigma_rel / (self.sizes.len().max(1) as f32).sqrt()
     }
 
     /// Ranges the track by the detection's class size while it has no measured distance.
@@ -526,11 +531,12 @@ impl Track {
     /// A distance measured `ago_s` seconds before the track's time into the range filter, which
     /// starts afresh where it had only priors; after readings the size constant carried, the
     /// filter's distance first gets back the error they shared.
-    fn measure(&mut self, z: f32, sigma: f32, gate: f32, ago_s: f64) {
-        if let Some(range) = self.range.as_mut().filter(|_| self.carried_rel > 0.0) {
-            range.widen(self.carried_rel);
+    fn measure(&mut self, z: f32, sigma: f32, gate: f32, ago_s: f64, config: &TrackerConfig) {
+        let shared = self.constant_sigma_rel(config);
+        if let Some(range) = self.range.as_mut().filter(|_| self.carried) {
+            range.widen(shared);
         }
-        self.carried_rel = 0.0;
+        self.carried = false;
         self.take(z, sigma, gate, ago_s);
     }
 
@@ -566,12 +572,12 @@ impl Track {
         let scaled = if measured.is_none() { self.scaled_distance(det, config) } else { None };
         let prior = match (measured, scaled) {
             (Some(z), _) => {
-                self.measure(z, config.range_sigma_rel, config.range_gate_sigma, 0.0);
+                self.measure(z, config.range_sigma_rel, config.range_gate_sigma, 0.0, config);
                 None
             }
             (None, Some((z, sigma))) => {
                 self.take(z, sigma, config.range_gate_sigma, 0.0);
-                self.carried_rel = config.range_sigma_rel / (self.sizes.len().max(1) as f32).sqrt();
+                self.carried = true;
                 None
             }
             (None, None) => self.take_prior(det),
@@ -858,7 +864,7 @@ impl Tracker {
         let ago = self.last_timestamp.map_or(0.0, |now| now - sighting.t);
         let config = &self.config;
         if let Some(track) = self.tracks.iter_mut().find(|t| t.key == sighting.key) {
-            track.measure(distance_m, config.range_sigma_rel, config.range_gate_sigma, ago);
+            track.measure(distance_m, config.range_sigma_rel, config.range_gate_sigma, ago, config);
             let det = TrackInput {
                 bbox: sighting.bbox,
                 confidence: track.confidence,
