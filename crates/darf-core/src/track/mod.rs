@@ -634,7 +634,8 @@ impl Track {
         let ttc = self.ttc(config);
         Some(TrackInfo {
             track_id: self.id,
-            distance_m: self.range.as_ref().and_then(|r| finite(r.distance())),
+            // A prediction carried past the camera is no distance.
+            distance_m: self.range.as_ref().and_then(|r| finite(r.distance())).filter(|z| *z > 0.0),
             closing_speed_mps: self.range.as_ref().and_then(RangeFilter::closing_speed).and_then(finite),
             ttc_s: ttc.map(|(t, _)| t),
             ttc_source: ttc.map(|(_, s)| s),
@@ -920,7 +921,14 @@ impl Tracker {
                 prior: size.and_then(|size| size.prior(d.class_id, &d.class, &d.bbox, (result.width, result.height))),
             })
             .collect();
-        let (infos, coasting) = self.update_searched(t, &inputs, searched);
+        // A box whose centre has left the frame cannot be seen: the track is missed, not
+        // carried on as if it were still there.
+        let (w, h) = (result.width as f32, result.height as f32);
+        let in_frame = |b: &BBox| {
+            let (cx, cy) = b.centre();
+            (0.0..w).contains(&cx) && (0.0..h).contains(&cy)
+        };
+        let (infos, coasting) = self.update_searched(t, &inputs, |b| !in_frame(b) || searched(b));
         for (det, info) in result.detections.iter_mut().zip(infos) {
             let Some(info) = info else { continue };
             det.distance_raw_m = det.distance_raw_m.or(info.scaled_distance_m);
@@ -1206,6 +1214,67 @@ mod tests {
         let mut other = Tracker::new(TrackerConfig::default());
         other.add_sighting_distance(&stale, 10.0, 0.0, Cut::default());
         assert_eq!(other.tracks().count(), 0);
+    }
+
+    /// A frame result `w × h` with cars at these boxes, `t` seconds in.
+    fn result_with(t: f64, w: u32, h: u32, boxes: &[BBox]) -> FrameResult {
+        let det = |b: &BBox| crate::output::RangedDetection {
+            class_id: 2,
+            class: "car".into(),
+            confidence: 0.9,
+            bbox: *b,
+            relative_depth: f32::NAN,
+            distance_m: None,
+            distance_raw_m: Some(10.0),
+            distance_sigma_m: None,
+            track_id: None,
+            closing_speed_mps: None,
+            ttc_s: None,
+            ttc_source: None,
+            predicted: false,
+            centre_offset_m: 0.0,
+        };
+        FrameResult {
+            frame: 0,
+            source: "test".into(),
+            timestamp_ms: Some(t * 1e3),
+            width: w,
+            height: h,
+            roi: crate::output::RoiSummary { boxes: vec![], fraction: 0.0 },
+            detections: boxes.iter().map(det).collect(),
+            ran: Default::default(),
+            ranging: crate::ranging::RangingInfo {
+                method: "depth-metric".into(),
+                model: None,
+                statistic: None,
+                fallback_from: None,
+                road_fit: None,
+                camera: None,
+            },
+            timings_ms: Default::default(),
+        }
+    }
+
+    #[test]
+    fn a_track_that_leaves_the_frame_is_not_reported_from_its_prediction() {
+        let mut tracker = Tracker::new(TrackerConfig::default());
+        // A car drives out to the right at 60 px a frame, seen on the first five frames.
+        let car_at = |k: usize| BBox::new(250.0 + 60.0 * k as f32, 200.0, 350.0 + 60.0 * k as f32, 260.0);
+        for k in 0..5 {
+            let mut r = result_with(k as f64 / FPS, 640, 360, &[car_at(k)]);
+            tracker.track_result_searched(&mut r, 0.0, |_| true, &[], None, None);
+        }
+        // Then the detector looks elsewhere: the track coasts while its box is in the frame...
+        let mut r = result_with(0.5, 640, 360, &[]);
+        tracker.track_result_searched(&mut r, 0.0, |_| false, &["car".into()], None, None);
+        assert_eq!(r.detections.len(), 1, "{:?}", r.detections);
+        assert!(r.detections[0].predicted);
+        // ...and is no longer reported once its predicted centre has left it.
+        for k in 6..9 {
+            let mut r = result_with(k as f64 / FPS, 640, 360, &[]);
+            tracker.track_result_searched(&mut r, 0.0, |_| false, &["car".into()], None, None);
+            assert!(r.detections.is_empty(), "frame {k}: {:?}", r.detections);
+        }
     }
 
     #[test]
