@@ -242,28 +242,6 @@ mod tests {
         }
     }
 
-    fn result_of(width: u32, height: u32, detections: Vec<RangedDetection>) -> FrameResult {
-        FrameResult {
-            frame: 0,
-            source: "test".into(),
-            timestamp_ms: Some(0.0),
-            width,
-            height,
-            roi: crate::output::RoiSummary { boxes: vec![], fraction: 0.0 },
-            detections,
-            ran: Default::default(),
-            ranging: crate::ranging::RangingInfo {
-                method: "depth-metric".into(),
-                model: None,
-                statistic: None,
-                fallback_from: None,
-                road_fit: None,
-                camera: None,
-            },
-            timings_ms: Default::default(),
-        }
-    }
-
     #[test]
     fn labels_show_the_track_and_time_to_collision_when_known() {
         assert_eq!(label(&det(None, None)), "car 0.88 12.3m");
@@ -284,7 +262,7 @@ mod tests {
             })
             .collect();
         dets.push(RangedDetection { bbox: BBox::new(150.0, 230.0, 400.0, 360.0), distance_m: Some(8.0), ttc_s: Some(1.2), ..det(Some(9), None) });
-        let result = result_of(640, 360, dets);
+        let result = FrameResult::with_detections(640, 360, 0.0, dets);
         let placed = place_labels(&result, 3.0);
         for (i, a) in placed.iter().enumerate() {
             assert!(a.rect.x1 >= 0.0 && a.rect.y1 >= 0.0 && a.rect.x2 <= 640.0 && a.rect.y2 <= 360.0, "{a:?}");
@@ -312,7 +290,7 @@ mod tests {
         assert_eq!(style(&det(Some(1), None), 3.0), (class_rgb(2), 2));
         // The warning box is drawn in the warning colour on the annotated frame.
         let frame = RgbImage::new(80, 60);
-        let result = result_of(80, 60, vec![det(Some(1), Some(1.0))]);
+        let result = FrameResult::with_detections(80, 60, 0.0, vec![det(Some(1), Some(1.0))]);
         let out = annotate(&frame, &result, 3.0);
         assert_eq!(out.get_pixel(35, 49).0, WARNING_RGB, "bottom edge of the box");
     }

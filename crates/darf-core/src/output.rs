@@ -127,6 +127,32 @@ impl FrameResult {
     }
 }
 
+#[cfg(test)]
+impl FrameResult {
+    /// A `width × height` frame's result holding `detections`, everything else empty.
+    pub(crate) fn with_detections(width: u32, height: u32, timestamp_ms: f64, detections: Vec<RangedDetection>) -> Self {
+        FrameResult {
+            frame: 0,
+            source: "test".into(),
+            timestamp_ms: Some(timestamp_ms),
+            width,
+            height,
+            roi: RoiSummary { boxes: vec![], fraction: 0.0 },
+            detections,
+            ran: Default::default(),
+            ranging: crate::ranging::RangingInfo {
+                method: "depth-metric".into(),
+                model: None,
+                statistic: None,
+                fallback_from: None,
+                road_fit: None,
+                camera: None,
+            },
+            timings_ms: Default::default(),
+        }
+    }
+}
+
 mod nan_as_null {
     use serde::{Deserialize, Deserializer, Serializer};
 

@@ -1234,25 +1234,7 @@ mod tests {
             predicted: false,
             centre_offset_m: 0.0,
         };
-        FrameResult {
-            frame: 0,
-            source: "test".into(),
-            timestamp_ms: Some(t * 1e3),
-            width: w,
-            height: h,
-            roi: crate::output::RoiSummary { boxes: vec![], fraction: 0.0 },
-            detections: boxes.iter().map(det).collect(),
-            ran: Default::default(),
-            ranging: crate::ranging::RangingInfo {
-                method: "depth-metric".into(),
-                model: None,
-                statistic: None,
-                fallback_from: None,
-                road_fit: None,
-                camera: None,
-            },
-            timings_ms: Default::default(),
-        }
+        FrameResult::with_detections(w, h, t * 1e3, boxes.iter().map(det).collect())
     }
 
     #[test]
