@@ -42,6 +42,12 @@ struct TrackingArgs {
     /// objects both matched.
     #[arg(long, value_name = "MODE")]
     compare: Option<darf_core::schedule::ScheduleMode>,
+
+    /// Run the part once per offset, started that many frames after --start (e.g. 0,2,4,6;
+    /// each run --max-frames long), and report every run with the means, least and most of
+    /// its scores: the schedule's passes fall on other frames from another start.
+    #[arg(long, value_name = "FRAMES", value_delimiter = ',')]
+    offsets: Vec<u64>,
 }
 
 #[derive(Debug, clap::Args)]
@@ -159,27 +165,110 @@ fn kitti_tracking(args: TrackingArgs) -> Result<std::process::ExitCode> {
     let camera = Camera::from_kitti_calib(&sequence.calib, camera_height(common, &config))?;
     config.camera = None;
 
-    let mut report = score_sequence(common, &config, &sequence, &labels, &camera)?;
-    if let Some(mode) = args.compare {
-        let mut other = config.clone();
-        other.schedule.mode = mode;
-        let other = score_sequence(common, &other, &sequence, &labels, &camera)?;
-        report.compare = Some(Box::new(Comparison { paired: paired(&report.accuracy, &other.accuracy), report: other }));
+    let score = |start: u64| -> Result<TrackingCostReport> {
+        let mut report = score_sequence(common, start, &config, &sequence, &labels, &camera)?;
+        if let Some(mode) = args.compare {
+            let mut other = config.clone();
+            other.schedule.mode = mode;
+            let other = score_sequence(common, start, &other, &sequence, &labels, &camera)?;
+            report.compare = Some(Box::new(Comparison { paired: paired(&report.accuracy, &other.accuracy), report: other }));
+        }
+        Ok(report)
+    };
+    if args.offsets.is_empty() {
+        let report = score(common.start)?;
+        print_report(common.json, &report, || report.table())?;
+    } else {
+        let runs = args
+            .offsets
+            .iter()
+            .map(|&o| score(common.start + o).with_context(|| format!("the run started {o} frame(s) after --start")))
+            .collect::<Result<Vec<_>>>()?;
+        let report = OffsetsReport::new(common.start, &args.offsets, runs);
+        print_report(common.json, &report, || report.table())?;
     }
-    print_report(common.json, &report, || report.table())?;
     Ok(std::process::ExitCode::SUCCESS)
 }
 
-/// One run of the configured pipeline over the sequence, scored.
+/// `--offsets`: the runs from each start, and their scores' spread.
+#[derive(Debug, serde::Serialize)]
+struct OffsetsReport {
+    /// The frame each run started at.
+    starts: Vec<u64>,
+    /// Each score's mean, least and most over the runs (where every run has it).
+    summary: std::collections::BTreeMap<&'static str, Spread>,
+    runs: Vec<TrackingCostReport>,
+}
+
+#[derive(Debug, serde::Serialize)]
+struct Spread {
+    mean: f64,
+    min: f64,
+    max: f64,
+}
+
+/// The scores `--offsets` summarises, by name.
+type Score = (&'static str, fn(&TrackingCostReport) -> Option<f64>);
+
+const SCORES: [Score; 14] = [
+    ("cost_ratio", |r| Some(r.cost_ratio)),
+    ("depth_ratio", |r| Some(r.depth_ratio)),
+    ("near_recall", |r| r.accuracy.near_recall),
+    ("mota", |r| r.accuracy.mota),
+    ("idf1", |r| r.accuracy.idf1),
+    ("distance_abs_rel_median_raw", |r| r.accuracy.distance_abs_rel_median_raw),
+    ("distance_abs_rel_median_smoothed", |r| r.accuracy.distance_abs_rel_median_smoothed),
+    ("closing_speed_mae_mps", |r| r.accuracy.closing_speed_mae_mps),
+    ("compare.cost_ratio", |r| Some(r.compare.as_ref()?.report.cost_ratio)),
+    ("compare.near_recall", |r| r.compare.as_ref()?.report.accuracy.near_recall),
+    ("compare.distance_abs_rel_median_smoothed", |r| r.compare.as_ref()?.report.accuracy.distance_abs_rel_median_smoothed),
+    ("compare.closing_speed_mae_mps", |r| r.compare.as_ref()?.report.accuracy.closing_speed_mae_mps),
+    ("paired.distance_abs_rel_median_smoothed", |r| r.compare.as_ref()?.paired.distance_abs_rel_median_smoothed[0]),
+    ("paired.compare.distance_abs_rel_median_smoothed", |r| r.compare.as_ref()?.paired.distance_abs_rel_median_smoothed[1]),
+];
+
+impl OffsetsReport {
+    fn new(start: u64, offsets: &[u64], runs: Vec<TrackingCostReport>) -> Self {
+        let summary = SCORES
+            .iter()
+            .filter_map(|(name, score)| {
+                let v: Vec<f64> = runs.iter().map(score).collect::<Option<_>>()?;
+                let n = v.len() as f64;
+                let spread = Spread {
+                    mean: v.iter().sum::<f64>() / n,
+                    min: v.iter().copied().fold(f64::INFINITY, f64::min),
+                    max: v.iter().copied().fold(f64::NEG_INFINITY, f64::max),
+                };
+                (!v.is_empty()).then_some((*name, spread))
+            })
+            .collect();
+        OffsetsReport { starts: offsets.iter().map(|o| start + o).collect(), summary, runs }
+    }
+
+    fn table(&self) -> String {
+        let mut out = String::new();
+        for (start, run) in self.starts.iter().zip(&self.runs) {
+            out.push_str(&format!("started at frame {start}:\n{}\n", run.table()));
+        }
+        out.push_str(&format!("over the {} runs, mean (least – most):\n", self.runs.len()));
+        for (name, s) in &self.summary {
+            out.push_str(&format!("  {name:50} {:.4} ({:.4} – {:.4})\n", s.mean, s.min, s.max));
+        }
+        out
+    }
+}
+
+/// One run of the configured pipeline over the sequence from frame `start`, scored.
 fn score_sequence(
     args: &CommonArgs,
+    start: u64,
     config: &darf_core::Config,
     sequence: &Sequence,
     labels: &[darf_core::eval::kitti::TrackLabel],
     camera: &Camera,
 ) -> Result<TrackingCostReport> {
     let video = sequence.video.to_string_lossy().into_owned();
-    let selection = Selection { start: args.start, every: 1, max: args.max_frames.map(|n| n as u64) };
+    let selection = Selection { start, every: 1, max: args.max_frames.map(|n| n as u64) };
     let (info, items) = source::open(&video, selection, Duration::from_secs(10), Arc::new(AtomicBool::new(false)))?;
     let mut pipeline = Pipeline::new(config).context("loading models")?;
     if !args.self_calibrate {

@@ -210,6 +210,32 @@ fn eval_and_bench_report_the_cost_ratio() {
 }
 
 #[test]
+fn eval_from_several_starts_reports_each_run_and_their_spread() {
+    let sequence = shared().join("data/kitti_tracking/0000");
+    let args = [sequence.to_str().unwrap(), "--json", "-q", "--start", "40", "--max-frames", "15", "--offsets", "0,3"];
+    let out = darf_sub(&["eval", "kitti-tracking"], &args);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let v: Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(v["starts"], serde_json::json!([40, 43]), "{v}");
+    let runs = v["runs"].as_array().unwrap();
+    assert_eq!(runs.len(), 2);
+    assert!(runs.iter().all(|r| r["frames"] == 15 && r["runs"]["frames"] == 15), "{v}");
+    // The two starts put the cadence's passes on other frames of the same stretch.
+    let mean = |key: &str| runs.iter().map(|r| r[key].as_f64().unwrap()).sum::<f64>() / 2.0;
+    for key in ["cost_ratio", "near_recall", "mota"] {
+        let s = &v["summary"][key];
+        let (m, lo, hi) = (s["mean"].as_f64().unwrap(), s["min"].as_f64().unwrap(), s["max"].as_f64().unwrap());
+        assert!((m - mean(key)).abs() < 1e-9 && lo <= m && m <= hi, "{key}: {s}");
+    }
+    // Without --compare there is nothing compared to summarise.
+    assert!(v["summary"].get("compare.cost_ratio").is_none(), "{v}");
+    // An offset past the end is an error naming the run.
+    let out = darf_sub(&["eval", "kitti-tracking"], &[sequence.to_str().unwrap(), "-q", "--max-frames", "5", "--offsets", "0,500"]);
+    assert!(!out.status.success());
+    assert!(stderr(&out).contains("500 frame(s) after --start"), "{}", stderr(&out));
+}
+
+#[test]
 fn depth_beside_the_frames_comes_in_a_frame_later_and_keeps_every_frame() {
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("out.jsonl");
