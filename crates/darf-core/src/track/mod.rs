@@ -10,6 +10,10 @@
 //! Time is the caller's timestamps, not frame counts: velocities are per second and a dropped
 //! frame simply makes a longer prediction step.
 //!
+//! On a frame the detector saw only in part ([`Tracker::track_result_searched`]), a confirmed
+//! track it did not look for coasts on its prediction and is reported from it, unless its
+//! predicted centre has left the frame: an object there cannot be seen, so the track is missed.
+//!
 //! ```
 //! use darf_core::track::{TrackInput, Tracker, TrackerConfig};
 //! use darf_core::BBox;
