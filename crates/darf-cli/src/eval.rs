@@ -179,6 +179,13 @@ fn kitti_tracking(args: TrackingArgs) -> Result<std::process::ExitCode> {
         let report = score(common.start)?;
         print_report(common.json, &report, || report.table())?;
     } else {
+        // Each start must be in the video, checked before hours of runs rather than after.
+        let video = sequence.video.to_string_lossy().into_owned();
+        let (info, _) = source::open(&video, Selection { start: 0, every: 1, max: Some(0) }, Duration::from_secs(10), Arc::new(AtomicBool::new(false)))?;
+        if let Some(frames) = info.frames {
+            let last = args.offsets.iter().max().map_or(common.start, |o| common.start + o);
+            ensure!(last < frames, "--offsets: the run started {} frame(s) after --start begins at frame {last}, but {video} has {frames} frames", last - common.start);
+        }
         let runs = args
             .offsets
             .iter()

@@ -229,10 +229,12 @@ fn eval_from_several_starts_reports_each_run_and_their_spread() {
     }
     // Without --compare there is nothing compared to summarise.
     assert!(v["summary"].get("compare.cost_ratio").is_none(), "{v}");
-    // An offset past the end is an error naming the run.
-    let out = darf_sub(&["eval", "kitti-tracking"], &[sequence.to_str().unwrap(), "-q", "--max-frames", "5", "--offsets", "0,500"]);
+    // An offset past the end is an error naming the run, before any run.
+    let started = std::time::Instant::now();
+    let out = darf_sub(&["eval", "kitti-tracking"], &[sequence.to_str().unwrap(), "-q", "--offsets", "0,500"]);
     assert!(!out.status.success());
-    assert!(stderr(&out).contains("500 frame(s) after --start"), "{}", stderr(&out));
+    assert!(stderr(&out).contains("500 frame(s) after --start") && stderr(&out).contains("154 frames"), "{}", stderr(&out));
+    eprintln!("refused in {:.1} s", started.elapsed().as_secs_f64());
 }
 
 #[test]
