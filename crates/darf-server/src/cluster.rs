@@ -90,6 +90,10 @@ pub struct Cluster {
     nodes: kv::Store,
     owned: Mutex<BTreeMap<String, Owned>>,
     metrics: ClusterMetrics,
+    /// Held through each round and through the drain: a round still running at shutdown could
+    /// put the heartbeat back after the drain purged it, and the others would count this node
+    /// live, and leave its cameras alone, until the key expired a lease later.
+    rounds: Mutex<()>,
 }
 
 /// Counters of `/metrics`.
@@ -153,7 +157,7 @@ impl Cluster {
         .map_err(|e| nats_error("the results stream", e))?;
         crate::pushed::create_stream(&js).await?;
         let metrics = ClusterMetrics::register(metrics)?;
-        Ok(Cluster { config, js, specs, leases, nodes, owned: Mutex::new(BTreeMap::new()), metrics })
+        Ok(Cluster { config, js, specs, leases, nodes, owned: Mutex::new(BTreeMap::new()), metrics, rounds: Mutex::new(()) })
     }
 
     pub fn node_id(&self) -> &str {
@@ -257,6 +261,7 @@ impl Cluster {
         };
         loop {
             tokio::select! {
+                biased;
                 _ = app.shutdown.cancelled() => break,
                 _ = tick.tick() => {}
                 entry = async { released.as_mut()?.next().await }, if released.is_some() => match entry {
@@ -264,6 +269,10 @@ impl Cluster {
                     Some(Ok(_)) => continue,
                     _ => released = None,
                 },
+            }
+            let _round = self.rounds.lock().await;
+            if app.shutdown.is_cancelled() {
+                break;
             }
             // A broker that stops answering must not stall the node's rounds for good.
             match tokio::time::timeout(ROUND_TIMEOUT, self.round(&app)).await {
@@ -387,6 +396,8 @@ impl Cluster {
     /// At shutdown: the node leaves and hands every camera back at once (the others claim them
     /// as the leases go), then stops them.
     pub async fn drain(&self, app: &Arc<App>) {
+        // After the round in flight, if any; none starts after it (shutdown is cancelled).
+        let _round = self.rounds.lock().await;
         let _ = self.nodes.purge(self.node_id()).await;
         let ids: Vec<String> = self.owned.lock().await.keys().cloned().collect();
         for id in &ids {

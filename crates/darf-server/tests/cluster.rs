@@ -372,7 +372,8 @@ async fn cameras_are_balanced_taken_over_and_handed_over_across_nodes() {
         let m = messages.iter().find(|v| v["frame"].as_u64() == Some(pushed[n])).unwrap_or_else(|| panic!("no error result for frame {n}"));
         assert_eq!((&m["type"], &m["error"]), (&Value::from("error"), &Value::from(error)), "{m}");
     }
-    assert!(messages.iter().filter(|v| v["type"] == "result").count() >= pushed.len() - 2, "the camera went on past its bad frames");
+    let others: Vec<&Value> = messages.iter().filter(|v| v["type"] != "result").collect();
+    assert!(messages.iter().filter(|v| v["type"] == "result").count() >= pushed.len() - 2, "the camera went on past its bad frames: {others:?}");
     // Its own calibration went with it to every owner: ranged with a camera (the others,
     // without one, by the depth net's metres).
     let methods: BTreeSet<(String, String)> = messages
