@@ -179,19 +179,18 @@ fn kitti_tracking(args: TrackingArgs) -> Result<std::process::ExitCode> {
         let report = score(common.start)?;
         print_report(common.json, &report, || report.table())?;
     } else {
+        let starts: Vec<u64> = args.offsets.iter().map(|o| common.start + o).collect();
         // Each start must be in the video, checked before hours of runs rather than after.
         let video = sequence.video.to_string_lossy().into_owned();
         let (info, _) = source::open(&video, Selection { start: 0, every: 1, max: Some(0) }, Duration::from_secs(10), Arc::new(AtomicBool::new(false)))?;
-        if let Some(frames) = info.frames {
-            let last = args.offsets.iter().max().map_or(common.start, |o| common.start + o);
+        if let (Some(frames), Some(&last)) = (info.frames, starts.iter().max()) {
             ensure!(last < frames, "--offsets: the run started {} frame(s) after --start begins at frame {last}, but {video} has {frames} frames", last - common.start);
         }
-        let runs = args
-            .offsets
+        let runs = starts
             .iter()
-            .map(|&o| score(common.start + o).with_context(|| format!("the run started {o} frame(s) after --start")))
+            .map(|&start| score(start).with_context(|| format!("the run started {} frame(s) after --start", start - common.start)))
             .collect::<Result<Vec<_>>>()?;
-        let report = OffsetsReport::new(common.start, &args.offsets, runs);
+        let report = OffsetsReport::new(starts, runs);
         print_report(common.json, &report, || report.table())?;
     }
     Ok(std::process::ExitCode::SUCCESS)
@@ -235,21 +234,22 @@ const SCORES: [Score; 14] = [
 ];
 
 impl OffsetsReport {
-    fn new(start: u64, offsets: &[u64], runs: Vec<TrackingCostReport>) -> Self {
+    fn new(starts: Vec<u64>, runs: Vec<TrackingCostReport>) -> Self {
         let summary = SCORES
             .iter()
             .filter_map(|(name, score)| {
                 let v: Vec<f64> = runs.iter().map(score).collect::<Option<_>>()?;
-                let n = v.len() as f64;
-                let spread = Spread {
-                    mean: v.iter().sum::<f64>() / n,
-                    min: v.iter().copied().fold(f64::INFINITY, f64::min),
-                    max: v.iter().copied().fold(f64::NEG_INFINITY, f64::max),
-                };
-                (!v.is_empty()).then_some((*name, spread))
+                (!v.is_empty()).then(|| {
+                    let spread = Spread {
+                        mean: v.iter().sum::<f64>() / v.len() as f64,
+                        min: v.iter().copied().fold(f64::INFINITY, f64::min),
+                        max: v.iter().copied().fold(f64::NEG_INFINITY, f64::max),
+                    };
+                    (*name, spread)
+                })
             })
             .collect();
-        OffsetsReport { starts: offsets.iter().map(|o| start + o).collect(), summary, runs }
+        OffsetsReport { starts, summary, runs }
     }
 
     fn table(&self) -> String {
