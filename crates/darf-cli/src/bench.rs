@@ -107,10 +107,12 @@ pub fn run(args: Args) -> Result<std::process::ExitCode> {
     let imgsz = config.detector.imgsz;
     let ms = |d: Duration| d.as_secs_f64() * 1e3;
 
-    // Warm-up: the first run of each session allocates its buffers.
+    // Warm-up: ONNX Runtime's first two runs of a session set it up (1.2–1.35× a later run).
     if let Some((source, frame, _)) = frames.first() {
-        pipeline.process_with(frame, 0, source, &with_darf)?;
-        pipeline.process_with(frame, 0, source, &without)?;
+        for _ in 0..darf_core::runtime::WARM_UP_RUNS {
+            pipeline.process_with(frame, 0, source, &with_darf)?;
+            pipeline.process_with(frame, 0, source, &without)?;
+        }
     }
 
     let mut s = Samples::default();

@@ -33,6 +33,10 @@ pub fn int8_saturates() -> bool {
     }
 }
 
+/// Untimed runs that timings start after: a session's first two runs take 1.2–1.35× a later
+/// one's (RT-MonoDepth-S: 63 and 57 ms, then 47 ms, on 2 cores), its set-up and not its cost.
+pub const WARM_UP_RUNS: usize = 2;
+
 /// Where the setup script puts the library, relative to the project root.
 const LOCAL_LIB_DIR: &str = ".darf/onnxruntime";
 
