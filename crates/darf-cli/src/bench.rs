@@ -107,7 +107,7 @@ pub fn run(args: Args) -> Result<std::process::ExitCode> {
     let imgsz = config.detector.imgsz;
     let ms = |d: Duration| d.as_secs_f64() * 1e3;
 
-    // Warm-up: ONNX Runtime's first two runs of a session set it up (1.2–1.35× a later run).
+    // Warm-up: a session's first runs are its set-up, not its cost.
     if let Some((source, frame, _)) = frames.first() {
         for _ in 0..darf_core::runtime::WARM_UP_RUNS {
             pipeline.process_with(frame, 0, source, &with_darf)?;

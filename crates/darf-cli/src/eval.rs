@@ -281,9 +281,8 @@ fn score_sequence(
     if !args.self_calibrate {
         pipeline.set_camera(Some(camera.clone()))?;
     }
-    // Two untimed passes of both networks, so that their set-up is in no timing (ONNX
-    // Runtime's first two runs of a session take 1.2–1.35× a later one's); the video's focal
-    // length (a container tag) holds for all its frames.
+    // Untimed passes of both networks, so that their set-up is in no timing; the video's
+    // focal length (a container tag) holds for all its frames.
     if let Some(Ok(Item::Frame { image, focal, .. })) = source::open(&video, Selection { start: 0, every: 1, max: Some(1) }, Duration::from_secs(10), Arc::new(AtomicBool::new(false)))?.1.next() {
         if let Some(focal) = focal {
             pipeline.set_focal(focal);
