@@ -361,7 +361,8 @@ impl Pipeline {
     pub fn new(config: &Config) -> Result<Self> {
         config.validate()?;
         let depth_path = config.depth_model_path();
-        if crate::runtime::int8_saturates() && depth_path.file_name().is_some_and(|n| n.to_string_lossy().contains("int8")) {
+        let saturating_int8 = |name: &str| name.contains("int8") && name != crate::runtime::DEPTH_REDUCED_RANGE_FILE;
+        if crate::runtime::int8_saturates() && depth_path.file_name().is_some_and(|n| saturating_int8(&n.to_string_lossy())) {
             tracing::warn!(
                 "{}: this CPU has no VNNI, so ONNX Runtime's int8 kernels may saturate and the depth net's metres drift; its fp32 copy is the default here",
                 depth_path.display()

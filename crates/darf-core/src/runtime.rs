@@ -122,7 +122,20 @@ pub fn find_library() -> Option<PathBuf> {
     if let Some(path) = std::env::var_os("ORT_DYLIB_PATH") {
         return Some(PathBuf::from(path));
     }
-    let name = "libonnxruntime.so";
+    find_local(&Path::new(LOCAL_LIB_DIR).join("libonnxruntime.so"))
+}
+
+/// Where the setup script puts models it derives from the shared ones, relative to the
+/// project root.
+pub const LOCAL_MODELS_DIR: &str = ".darf/models";
+
+/// The RT-MonoDepth-S copy with 7-bit weights that setup makes on CPUs without VNNI
+/// (`scripts/quantize_depth.py`), which cannot saturate there.
+pub const DEPTH_REDUCED_RANGE_FILE: &str = "rtmonodepth_s_dyn_int8_rr.onnx";
+
+/// `relative` (a path under the project root, such as `.darf/…`) in the working directory or
+/// any parent of it or of the running executable.
+pub fn find_local(relative: &Path) -> Option<PathBuf> {
     let mut starts = Vec::new();
     if let Ok(cwd) = std::env::current_dir() {
         starts.push(cwd);
@@ -132,11 +145,12 @@ pub fn find_library() -> Option<PathBuf> {
             starts.push(dir.to_path_buf());
         }
     }
-    starts
-        .iter()
-        .flat_map(|start| start.ancestors())
-        .map(|dir| dir.join(LOCAL_LIB_DIR).join(name))
-        .find(|candidate| candidate.exists())
+    find_under(&starts, relative)
+}
+
+/// `relative` under the first of `starts` or their parents that has it.
+fn find_under(starts: &[PathBuf], relative: &Path) -> Option<PathBuf> {
+    starts.iter().flat_map(|start| start.ancestors()).map(|dir| dir.join(relative)).find(|candidate| candidate.exists())
 }
 
 /// The process-wide ONNX Runtime environment, loading the library on first use.
@@ -251,4 +265,22 @@ pub(crate) fn run_image_model(
         .ok_or_else(|| Error::inference(model, format!("the model produced no output named `{output}`")))?;
     let (out_shape, out) = value.try_extract_tensor::<f32>().map_err(|e| Error::inference(model, e))?;
     Ok((out_shape.to_vec(), out.to_vec()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_local_file_is_found_from_any_folder_below_the_project_root() {
+        let root = std::env::temp_dir().join(format!("darf-find-local-{}", std::process::id()));
+        let deep = root.join("crates/x/src");
+        std::fs::create_dir_all(&deep).unwrap();
+        std::fs::create_dir_all(root.join(LOCAL_MODELS_DIR)).unwrap();
+        let relative = Path::new(LOCAL_MODELS_DIR).join(DEPTH_REDUCED_RANGE_FILE);
+        assert_eq!(find_under(&[deep.clone()], &relative), None);
+        std::fs::write(root.join(&relative), b"model").unwrap();
+        assert_eq!(find_under(&[deep], &relative), Some(root.join(&relative)));
+        std::fs::remove_dir_all(&root).unwrap();
+    }
 }
