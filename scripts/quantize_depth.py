@@ -14,6 +14,7 @@ import os
 import sys
 
 import numpy as np
+import onnx
 from PIL import Image
 from onnxruntime.quantization import CalibrationDataReader, QuantFormat, QuantType, quantize_static
 from onnxruntime.quantization.shape_inference import quant_pre_process
@@ -45,25 +46,26 @@ def main():
     if len(paths) < CALIBRATION_FRAMES:
         sys.exit(f"{image_dir}: {CALIBRATION_FRAMES} calibration frames (*.png) needed, found {len(paths)}")
     os.makedirs(os.path.dirname(os.path.abspath(output)), exist_ok=True)
-    prepared = output + ".pre.onnx"
-    quant_pre_process(source, prepared)
-    import onnx
-
-    input_name = onnx.load(prepared).graph.input[0].name
-    partial = output + ".part"
-    quantize_static(
-        prepared,
-        partial,
-        Frames(input_name, paths),
-        quant_format=QuantFormat.QDQ,
-        per_channel=True,
-        reduce_range=True,
-        activation_type=QuantType.QUInt8,
-        weight_type=QuantType.QInt8,
-    )
-    os.remove(prepared)
-    # Only a finished file gets the name darf looks for.
-    os.replace(partial, output)
+    prepared, partial = output + ".pre.onnx", output + ".part"
+    try:
+        quant_pre_process(source, prepared)
+        input_name = onnx.load(prepared).graph.input[0].name
+        quantize_static(
+            prepared,
+            partial,
+            Frames(input_name, paths),
+            quant_format=QuantFormat.QDQ,
+            per_channel=True,
+            reduce_range=True,
+            activation_type=QuantType.QUInt8,
+            weight_type=QuantType.QInt8,
+        )
+        # Only a finished file gets the name darf looks for.
+        os.replace(partial, output)
+    finally:
+        for leftover in (prepared, partial):
+            if os.path.exists(leftover):
+                os.remove(leftover)
     print(f"wrote {output}")
 
 

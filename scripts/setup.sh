@@ -27,6 +27,7 @@ trap 'rm -rf "$tmp"' EXIT
 quantize_depth() {
   local models="${DARF_MODELS:-$root/../shared/models}"
   local frames="$root/../shared/data/kitti/image_2"
+  # The name darf looks for (runtime::DEPTH_REDUCED_RANGE_FILE).
   local out="$root/.darf/models/rtmonodepth_s_dyn_int8_rr.onnx"
   if [[ "$(uname -m)" != x86_64 || -f "$out" ]] || grep -qE 'avx512_vnni|avx_vnni' /proc/cpuinfo 2>/dev/null; then
     return 0
@@ -37,7 +38,7 @@ quantize_depth() {
   fi
   echo "Quantizing the depth net for this CPU (no VNNI)..."
   if "$python" -m pip install --quiet --disable-pip-version-check --target "$tmp/py" \
-      "onnxruntime==$ORT_VERSION" onnx pillow \
+      --find-links "$tmp" "onnxruntime==$ORT_VERSION" onnx pillow \
     && PYTHONPATH="$tmp/py" "$python" "$root/scripts/quantize_depth.py" \
       "$models/rtmonodepth_s_dyn.onnx" "$frames" "$out"; then
     echo "depth net for CPUs without VNNI in $out"
@@ -48,17 +49,14 @@ quantize_depth() {
 
 if [[ -f "$lib" ]]; then
   echo "ONNX Runtime $ORT_VERSION already in $dest"
-  quantize_depth
-  exit 0
-fi
+else
+  echo "Fetching onnxruntime==$ORT_VERSION wheel from PyPI..."
+  "$python" -m pip download --quiet --no-deps --only-binary=:all: \
+    --dest "$tmp" "onnxruntime==$ORT_VERSION"
+  wheel="$(ls "$tmp"/onnxruntime-*.whl | head -n 1)"
 
-echo "Fetching onnxruntime==$ORT_VERSION wheel from PyPI..."
-"$python" -m pip download --quiet --no-deps --only-binary=:all: \
-  --dest "$tmp" "onnxruntime==$ORT_VERSION"
-wheel="$(ls "$tmp"/onnxruntime-*.whl | head -n 1)"
-
-mkdir -p "$dest"
-"$python" - "$wheel" "$dest" <<'PY'
+  mkdir -p "$dest"
+  "$python" - "$wheel" "$dest" <<'PY'
 import sys, zipfile, os
 wheel, dest = sys.argv[1], sys.argv[2]
 with zipfile.ZipFile(wheel) as z:
@@ -68,6 +66,7 @@ with zipfile.ZipFile(wheel) as z:
             with z.open(name) as src, open(os.path.join(dest, base), "wb") as out:
                 out.write(src.read())
 PY
-ln -sf "libonnxruntime.so.$ORT_VERSION" "$dest/libonnxruntime.so"
-echo "ONNX Runtime $ORT_VERSION installed in $dest"
+  ln -sf "libonnxruntime.so.$ORT_VERSION" "$dest/libonnxruntime.so"
+  echo "ONNX Runtime $ORT_VERSION installed in $dest"
+fi
 quantize_depth

@@ -364,7 +364,7 @@ impl Pipeline {
         let saturating_int8 = |name: &str| name.contains("int8") && name != crate::runtime::DEPTH_REDUCED_RANGE_FILE;
         if crate::runtime::int8_saturates() && depth_path.file_name().is_some_and(|n| saturating_int8(&n.to_string_lossy())) {
             tracing::warn!(
-                "{}: this CPU has no VNNI, so ONNX Runtime's int8 kernels may saturate and the depth net's metres drift; its fp32 copy is the default here",
+                "{}: this CPU has no VNNI, so ONNX Runtime's int8 kernels may saturate and the depth net's metres drift; the default here is the copy with 7-bit weights that setup makes, else the fp32 net",
                 depth_path.display()
             );
         }
