@@ -129,7 +129,9 @@ pub(crate) async fn run(app: Arc<App>, camera: Arc<Camera>, spec: CameraSpec, re
     let results = crate::cluster::results_subject(&id);
     let mut consumer = None;
     let mut kept: std::collections::BTreeMap<u64, serde_json::Value> = Default::default();
-    while !camera.stopped() {
+    // Set once the workers refuse frames: the server is shutting down.
+    let mut closing = false;
+    while !camera.stopped() && !closing {
         let frames = match &consumer {
             Some(c) => c,
             None => match consumer_from_last_ack(&feed.js, &id).await {
@@ -186,7 +188,16 @@ pub(crate) async fn run(app: Arc<App>, camera: Arc<Camera>, spec: CameraSpec, re
                 None => {
                     let outcome = process(&app, &schedule, source.id, &name, limits, message.payload.clone(), seq, header, stored_s, calibration).await;
                     let (picture, outcome) = match outcome {
-                        Ok((picture, result)) => (Some(picture), Ok(result)),
+                        Ok(Some((picture, result))) => (Some(picture), Ok(result)),
+                        // Not processed: the frame stays unacknowledged, and the camera's next
+                        // owner does it.
+                        Ok(None) => {
+                            if let Err(e) = message.ack_with(jetstream::AckKind::Nak(None)).await {
+                                tracing::debug!(camera = id, frame = seq, "cannot hand a pushed frame back: {e}");
+                            }
+                            closing = true;
+                            break;
+                        }
                         Err(e) => (None, Err(e)),
                     };
                     let result = delivery.deliver(seq, picture, outcome);
@@ -214,7 +225,8 @@ pub(crate) async fn run(app: Arc<App>, camera: Arc<Camera>, spec: CameraSpec, re
 }
 
 /// One pushed frame: decoded within the server's limits, timed by its header (or by when it was
-/// stored), run through the workers on the camera's schedule.
+/// stored), run through the workers on the camera's schedule. `None` where the workers no longer
+/// take frames (the server is shutting down): the frame is the next owner's, not an error.
 #[allow(clippy::too_many_arguments)]
 async fn process(
     app: &Arc<App>,
@@ -227,7 +239,7 @@ async fn process(
     header: Option<String>,
     stored_s: f64,
     camera: Option<darf_core::ranging::camera::Camera>,
-) -> Result<(Arc<image::RgbImage>, darf_core::FrameResult), FrameError> {
+) -> Result<Option<(Arc<image::RgbImage>, darf_core::FrameResult)>, FrameError> {
     let t = match header {
         None => stored_s,
         Some(text) => match text.trim().parse::<f64>() {
@@ -256,10 +268,10 @@ async fn process(
         match app.scheduler.submit(source, job, 2) {
             Ok(()) => {
                 let result = result.await.map_err(|_| FrameError::Internal(format!("{name}: frame {seq}: the workers stopped")))??;
-                return Ok((picture, result));
+                return Ok(Some((picture, result)));
             }
             Err((SubmitError::Full, _)) => tokio::time::sleep(Duration::from_millis(5)).await,
-            Err((SubmitError::Closed, _)) => return Err(FrameError::Internal(format!("{name}: the server is shutting down"))),
+            Err((SubmitError::Closed, _)) => return Ok(None),
         }
     }
 }
