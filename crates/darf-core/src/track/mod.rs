@@ -115,7 +115,12 @@ pub struct TrackerConfig {
     /// gate off.
     pub range_gate_sigma: f32,
     /// Sigma of a distance carried by the box's scale change (`Z_ref · h_ref / h`, on frames
-    /// without depth), as a fraction of the distance: the smoothed box height's jitter.
+    /// without depth), as a fraction of the distance, beside the size constant's own error:
+    /// the box's jitter and how far its growth strays from the object's. On KITTI 0000's
+    /// scheduled runs the carried distances spread about the labels 1.0, 1.5 and 1.3 times as
+    /// widely as the measured ones (robust sigmas, frames 0–76, 40–119 and 77–153), which
+    /// makes this 0.047, 0.074 and 0.064 beside `range_sigma_rel`; 0.06 ranged all three
+    /// stretches closer and read closing speeds better than 0.04, the box's jitter alone.
     pub scale_sigma_rel: f32,
     /// Sigma of the camera's pitch about its mean over a carry (up to a keyframe interval),
     /// degrees: it moves the horizon, and so the distance a box's ground contact carries.
@@ -146,7 +151,7 @@ impl Default for TrackerConfig {
             range_sigma_rel: 0.05,
             range_accel_sigma: 2.0,
             range_gate_sigma: 3.0,
-            scale_sigma_rel: 0.04,
+            scale_sigma_rel: 0.06,
             pitch_sigma_deg: 0.2,
             min_closing_speed_mps: 0.1,
             min_expansion_rate: 0.01,
