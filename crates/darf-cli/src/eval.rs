@@ -279,7 +279,7 @@ fn score_sequence(
     let (info, items) = source::open(&video, selection, Duration::from_secs(10), Arc::new(AtomicBool::new(false)))?;
     let mut pipeline = Pipeline::new(config).context("loading models")?;
     if !args.self_calibrate {
-        pipeline.set_camera(Some(camera.clone()))?;
+        pipeline.set_camera(Some(*camera))?;
     }
     // Untimed passes of both networks, so that their set-up is in no timing; the video's
     // focal length (a container tag) holds for all its frames.
