@@ -204,6 +204,12 @@ impl Camera {
         self.stop.load(Ordering::SeqCst)
     }
 
+    /// Stops the camera's thread after its current frame (the workers refuse frames: the
+    /// server is shutting down).
+    pub(crate) fn stop(&self) {
+        self.stop.store(true, Ordering::SeqCst);
+    }
+
     pub(crate) fn update(&self, f: impl FnOnce(&mut CameraStatus)) {
         let mut status = self.status.lock().unwrap_or_else(|p| p.into_inner());
         f(&mut status);
@@ -448,7 +454,7 @@ fn pull(app: Arc<App>, camera: Arc<Camera>, spec: CameraSpec, recording: Option<
                 }
                 Ok(None) => {}
                 Err(_) => {
-                    camera.stop.store(true, Ordering::SeqCst);
+                    camera.stop();
                     break;
                 }
             }

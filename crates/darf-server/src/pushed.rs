@@ -129,9 +129,7 @@ pub(crate) async fn run(app: Arc<App>, camera: Arc<Camera>, spec: CameraSpec, re
     let results = crate::cluster::results_subject(&id);
     let mut consumer = None;
     let mut kept: std::collections::BTreeMap<u64, serde_json::Value> = Default::default();
-    // Set once the workers refuse frames: the server is shutting down.
-    let mut closing = false;
-    while !camera.stopped() && !closing {
+    while !camera.stopped() {
         let frames = match &consumer {
             Some(c) => c,
             None => match consumer_from_last_ack(&feed.js, &id).await {
@@ -195,7 +193,7 @@ pub(crate) async fn run(app: Arc<App>, camera: Arc<Camera>, spec: CameraSpec, re
                             if let Err(e) = message.ack_with(jetstream::AckKind::Nak(None)).await {
                                 tracing::debug!(camera = id, frame = seq, "cannot hand a pushed frame back: {e}");
                             }
-                            closing = true;
+                            camera.stop();
                             break;
                         }
                         Err(e) => (None, Err(e)),
