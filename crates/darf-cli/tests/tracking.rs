@@ -88,6 +88,26 @@ fn eval_kitti_tracking_scores_a_cut_off_video_on_the_frames_it_has() {
     assert!(v["recall"].as_f64().unwrap() > 0.3, "{v}");
 }
 
+#[test]
+fn the_schedule_ranges_the_sequence_played_backward_as_every_frame_does() {
+    // Backward, cars come into view cut by the frame's side, as overtaking traffic does, and
+    // the depth map reads such a box's near corner far too short; that first reading must not
+    // hold the track once its box is whole (7.5 against 4.9 % before it was provisional).
+    let dir = tempfile::tempdir().unwrap();
+    let reversed = dir.path().join("0000");
+    let script = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../scripts/reverse_sequence.sh");
+    let out = std::process::Command::new(&script).arg(sequence()).arg(&reversed).output().unwrap();
+    assert!(out.status.success(), "{}: {}", script.display(), stderr(&out));
+    let out = darf_sub(&["eval", "kitti-tracking"], &[reversed.to_str().unwrap(), "--json", "-q", "--compare", "every-frame"]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let v: Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(v["frames"], 154);
+    let distance = |r: &Value| r["distance_abs_rel_median_smoothed"].as_f64().unwrap_or_else(|| panic!("no distance error in {r}"));
+    let (adaptive, every) = (distance(&v), distance(&v["compare"]["report"]));
+    eprintln!("played backward: smoothed distance AbsRel {adaptive:.4} (adaptive) against {every:.4} (every frame)");
+    assert!(adaptive < 0.06 && adaptive < every + 0.01, "{adaptive} against {every}");
+}
+
 /// Each frame's detections of `class`, as `darf-cli VIDEO --jsonl -` reports them.
 fn detections(extra: &[&str], class: &str) -> Vec<Vec<Value>> {
     let video = shared().join("data/video/test_video.mp4");

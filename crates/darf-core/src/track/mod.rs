@@ -14,6 +14,11 @@
 //! track it did not look for coasts on its prediction and is reported from it, unless its
 //! predicted centre has left the frame: an object there cannot be seen, so the track is missed.
 //!
+//! A distance read on a box that the frame's edge cuts is provisional, as a class-size prior
+//! is ([`TrackerConfig::cut_sigma_rel`]): the depth map sees only the object's near side there,
+//! and such a first reading of a car coming into view must not hold its track once the box is
+//! whole.
+//!
 //! ```
 //! use darf_core::track::{TrackInput, Tracker, TrackerConfig};
 //! use darf_core::BBox;
@@ -122,6 +127,13 @@ pub struct TrackerConfig {
     /// makes this 0.047, 0.074 and 0.064 beside `range_sigma_rel`; 0.06 ranged all three
     /// stretches closer and read closing speeds better than 0.04, the box's jitter alone.
     pub scale_sigma_rel: f32,
+    /// Sigma of a distance measured on a box the frame's edge cuts, as a fraction of the
+    /// distance: the depth map sees only the part of the object in view (its near side, at the
+    /// picture's edge, where the net reads worst). On KITTI 0000, forward and played backward,
+    /// such readings erred by 20 % (median of 151) against 5.2 % inside the frame, so they are
+    /// provisional, as a size prior is: they range a track until its box is whole, they give no
+    /// size constant, and the first whole box's distance restarts the filter.
+    pub cut_sigma_rel: f32,
     /// Sigma of the camera's pitch about its mean over a carry (up to a keyframe interval),
     /// degrees: it moves the horizon, and so the distance a box's ground contact carries.
     /// KITTI 0000's inertial unit gives 0.16° about the 8-frame running mean.
@@ -152,6 +164,7 @@ impl Default for TrackerConfig {
             range_accel_sigma: 2.0,
             range_gate_sigma: 3.0,
             scale_sigma_rel: 0.06,
+            cut_sigma_rel: 0.3,
             pitch_sigma_deg: 0.2,
             min_closing_speed_mps: 0.1,
             min_expansion_rate: 0.01,
@@ -194,6 +207,7 @@ impl TrackerConfig {
             ("range_sigma_rel", self.range_sigma_rel),
             ("range_accel_sigma", self.range_accel_sigma),
             ("scale_sigma_rel", self.scale_sigma_rel),
+            ("cut_sigma_rel", self.cut_sigma_rel),
             ("ttc_warning_s", self.ttc_warning_s),
         ];
         for (name, v) in positive {
@@ -265,6 +279,11 @@ pub struct Cut {
 }
 
 impl Cut {
+    /// Any edge: the box is not the whole object.
+    pub fn any(&self) -> bool {
+        self.vertical || self.horizontal
+    }
+
     /// The edges of a `width × height` frame that `b` reaches (within 2 pixels).
     pub fn of(b: &BBox, width: u32, height: u32) -> Self {
         const EDGE_PX: f32 = 2.0;
@@ -394,9 +413,9 @@ struct Track {
     confidence: f32,
     /// The object's size constants `(Z_surface · h, Z_surface · w)` (metres × box pixels: the
     /// focal length times its real height and width), one per measured distance, the latest
-    /// [`SIZE_READINGS`], each `None` where a frame edge cut that side: their median carries
-    /// the distance over frames without one, as `K / h + centre offset` (by the width where
-    /// the frame's top or bottom cuts the box).
+    /// [`SIZE_READINGS`], from whole boxes only (a cut box's distance is provisional): their
+    /// median carries the distance over frames without one, as `K / h + centre offset` (by the
+    /// width where the frame's top or bottom cuts the box).
     sizes: std::collections::VecDeque<SizeReading>,
     /// The centre offset of the latest measured distance, m.
     offset_m: f64,
@@ -412,8 +431,8 @@ struct Track {
     last_horizon: Option<Horizon>,
 }
 
-/// What one measured distance says of the object, each `None` where the frame cut that side:
-/// its size constants `K = Z_surface · h` and `Z_surface · w`, and its ground constant
+/// What one measured distance on a whole box says of the object, each `None` where it says
+/// nothing (the ground constant without a horizon): its size constants `K = Z_surface · h` and `Z_surface · w`, and its ground constant
 /// `G = Z_surface · (y_bottom − y_horizon)` (on a flat road, `fy · H_camera`).
 #[derive(Debug, Clone, Copy, PartialEq)]
 struct SizeReading {
@@ -442,7 +461,7 @@ impl Track {
             class_id: det.class_id,
             status: Status::Tentative,
             kf: BoxFilter::new(&det.bbox)?,
-            range: det.distance_m.and_then(|z| RangeFilter::new(z, config.range_sigma_rel)),
+            range: det.distance_m.filter(|_| !det.cut.any()).and_then(|z| RangeFilter::new(z, config.range_sigma_rel)),
             range_prior: false,
             hits: 1,
             misses: 0,
@@ -458,20 +477,23 @@ impl Track {
         let filtered = track.kf.bbox();
         track.add_size(det, filtered.height(), filtered.y2);
         track.take_prior(det);
+        if let Some(z) = det.distance_m.filter(|_| det.cut.any()) {
+            track.take_cut(z, config);
+        }
         Some(track)
     }
 
-    /// Takes a measured distance into the size and ground constants, at the filter's (smoothed)
-    /// box `height` and bottom `bottom_y`, and the detection's width.
+    /// Takes a distance measured on a whole box into the size and ground constants, at the
+    /// filter's (smoothed) box `height` and bottom `bottom_y`, and the detection's width.
     fn add_size(&mut self, det: &TrackInput, height: f32, bottom_y: f32) {
-        let Some(z) = det.distance_m.filter(|z| z.is_finite() && *z > 0.0) else { return };
+        let Some(z) = det.distance_m.filter(|z| z.is_finite() && *z > 0.0 && !det.cut.any()) else { return };
         let offset = f64::from(det.centre_offset_m).max(0.0);
         let surface = f64::from(z) - offset;
-        let k = |side: f32, cut: bool| Some(surface * f64::from(side)).filter(|k| !cut && *k > 0.0 && k.is_finite());
+        let k = |side: f32| Some(surface * f64::from(side)).filter(|k| *k > 0.0 && k.is_finite());
         let reading = SizeReading {
-            height: k(height, det.cut.vertical),
-            width: k(det.bbox.width(), det.cut.horizontal),
-            ground: below_horizon(det, bottom_y).and_then(|b| k(b, false)),
+            height: k(height),
+            width: k(det.bbox.width()),
+            ground: below_horizon(det, bottom_y).and_then(k),
         };
         if surface > 0.0 && (reading.height.is_some() || reading.width.is_some() || reading.ground.is_some()) {
             if self.sizes.len() == SIZE_READINGS {
@@ -537,6 +559,19 @@ impl Track {
         Some(z)
     }
 
+    /// A distance measured on a box the frame cuts ([`TrackerConfig::cut_sigma_rel`]): a weak
+    /// reading where the track has whole boxes' distances, else provisional like a size prior.
+    fn take_cut(&mut self, z: f32, config: &TrackerConfig) {
+        match &mut self.range {
+            Some(range) if !self.range_prior => range.update(z, config.cut_sigma_rel, config.range_gate_sigma),
+            Some(range) => range.update(z, config.cut_sigma_rel, 0.0),
+            None => {
+                self.range = RangeFilter::new(z, config.cut_sigma_rel);
+                self.range_prior = self.range.is_some();
+            }
+        }
+    }
+
     /// A distance measured `ago_s` seconds before the track's time into the range filter, which
     /// starts afresh where it had only priors; after readings the size constant carried, the
     /// filter's distance first gets back the error they shared.
@@ -578,8 +613,11 @@ impl Track {
     fn hit(&mut self, det: &TrackInput, config: &TrackerConfig) -> Option<f32> {
         self.kf.update(&det.bbox);
         let measured = det.distance_m.filter(|z| z.is_finite() && *z > 0.0);
-        let scaled = if measured.is_none() { self.scaled_distance(det, config) } else { None };
-        let prior = match (measured, scaled) {
+        // A cut box's distance is weak ([`TrackerConfig::cut_sigma_rel`]): its scale carries
+        // the track beside it.
+        let whole = measured.filter(|_| !det.cut.any());
+        let scaled = if whole.is_none() { self.scaled_distance(det, config) } else { None };
+        let prior = match (whole, scaled) {
             (Some(z), _) => {
                 self.measure(z, config.range_sigma_rel, config.range_gate_sigma, 0.0, config);
                 None
@@ -591,7 +629,10 @@ impl Track {
             }
             (None, None) => self.take_prior(det),
         };
-        if measured.is_some() {
+        if let Some(z) = measured.filter(|_| whole.is_none()) {
+            self.take_cut(z, config);
+        }
+        if whole.is_some() {
             let filtered = self.kf.bbox();
             self.add_size(det, filtered.height(), filtered.y2);
         }
@@ -874,6 +915,10 @@ impl Tracker {
         let ago = self.last_timestamp.map_or(0.0, |now| now - sighting.t);
         let config = &self.config;
         if let Some(track) = self.tracks.iter_mut().find(|t| t.key == sighting.key) {
+            if cut.any() {
+                track.take_cut(distance_m, config);
+                return;
+            }
             track.measure(distance_m, config.range_sigma_rel, config.range_gate_sigma, ago, config);
             let det = TrackInput {
                 bbox: sighting.bbox,
@@ -1155,10 +1200,34 @@ mod tests {
     }
 
     #[test]
+    fn a_distance_read_on_a_cut_box_does_not_hold_the_track_once_its_box_is_whole() {
+        // A car that overtakes comes into view at the frame's side, receding at 5 m/s; while
+        // the side cuts its box the depth map reads its near corner, 45 % short. Ranged on
+        // every 8th frame: twice cut, then whole. The cut readings must neither seed the size
+        // constant nor let the filter gate out the whole box's distance.
+        let mut tracker = Tracker::new(TrackerConfig::default());
+        for k in 0..40 {
+            let t = k as f64 / FPS;
+            let z = 6.0 + 5.0 * t as f32;
+            let ranged = k % 8 == 0;
+            let mut det = ahead(z, ranged);
+            if k < 12 {
+                det.distance_m = ranged.then_some(0.55 * z);
+                det.cut = Cut { vertical: false, horizontal: true, bottom: false };
+            }
+            let info = tracker.update(t, &[det])[0];
+            if k >= 16 {
+                let d = info.and_then(|i| i.distance_m).expect("a distance");
+                assert!((d / z - 1.0).abs() < 0.05, "frame {k}: {d} vs {z}");
+            }
+        }
+    }
+
+    #[test]
     fn the_ground_contact_carries_a_box_cut_at_the_top_and_side() {
-        // A truck close on the right: the frame's top and right edges cut its box, so neither
-        // its height nor its width follows its scale; its bottom row below the horizon does
-        // (on a flat road `y_bottom − y_horizon = fy·H / Z`).
+        // A truck coming close on the right: seen whole at first, then the frame's top and
+        // right edges cut its box, so neither its height nor its width follows its scale; its
+        // bottom row below the horizon does (on a flat road `y_bottom − y_horizon = fy·H / Z`).
         const FY: f32 = 720.0;
         const HORIZON_Y: f32 = 180.0;
         let mut tracker = Tracker::new(TrackerConfig::default());
@@ -1167,19 +1236,21 @@ mod tests {
             let t = k as f64 / FPS;
             let z = 14.0 - 3.0 * t as f32;
             let bottom = HORIZON_Y + FY * 1.65 / z;
+            let whole = k < 8;
+            let (top, right) = if whole { (HORIZON_Y - FY * 2.0 / z, 1200.0) } else { (0.0, 1280.0) };
             let det = TrackInput {
-                bbox: BBox::new(900.0, 0.0, 1280.0, bottom),
+                bbox: BBox::new(900.0, top, right, bottom),
                 confidence: 0.9,
                 class_id: 7,
                 distance_m: (k % 8 == 0).then_some(z),
                 centre_offset_m: 0.0,
-                cut: Cut { vertical: true, horizontal: true, bottom: false },
+                cut: if whole { Cut::default() } else { Cut { vertical: true, horizontal: true, bottom: false } },
                 horizon: Some(horizon),
                 prior: None,
             };
             let info = tracker.update(t, &[det])[0];
             if k >= 3 && k % 8 != 0 {
-                let scaled = info.and_then(|i| i.scaled_distance_m).expect("a distance from the ground contact");
+                let scaled = info.and_then(|i| i.scaled_distance_m).expect("a distance from the scale or the ground contact");
                 assert!((scaled / z - 1.0).abs() < 0.03, "frame {k}: {scaled} vs {z}");
             }
         }
