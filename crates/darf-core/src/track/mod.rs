@@ -432,8 +432,9 @@ struct Track {
 }
 
 /// What one measured distance on a whole box says of the object, each `None` where it says
-/// nothing (the ground constant without a horizon): its size constants `K = Z_surface · h` and `Z_surface · w`, and its ground constant
-/// `G = Z_surface · (y_bottom − y_horizon)` (on a flat road, `fy · H_camera`).
+/// nothing (the ground constant without a horizon): its size constants `K = Z_surface · h`
+/// and `Z_surface · w`, and its ground constant `G = Z_surface · (y_bottom − y_horizon)` (on a
+/// flat road, `fy · H_camera`).
 #[derive(Debug, Clone, Copy, PartialEq)]
 struct SizeReading {
     height: Option<f64>,
@@ -560,11 +561,12 @@ impl Track {
     }
 
     /// A distance measured on a box the frame cuts ([`TrackerConfig::cut_sigma_rel`]): a weak
-    /// reading where the track has whole boxes' distances, else provisional like a size prior.
+    /// reading where the track has whole boxes' distances, else provisional (ungated) like a
+    /// size prior.
     fn take_cut(&mut self, z: f32, config: &TrackerConfig) {
+        let gate = if self.range_prior { 0.0 } else { config.range_gate_sigma };
         match &mut self.range {
-            Some(range) if !self.range_prior => range.update(z, config.cut_sigma_rel, config.range_gate_sigma),
-            Some(range) => range.update(z, config.cut_sigma_rel, 0.0),
+            Some(range) => range.update(z, config.cut_sigma_rel, gate),
             None => {
                 self.range = RangeFilter::new(z, config.cut_sigma_rel);
                 self.range_prior = self.range.is_some();
