@@ -157,7 +157,7 @@ impl DetectStage {
     ) -> Result<FrameOutput> {
         let mut out = self.run_frame(frame, depth, index, source, options, Some((t, &mut *schedule)))?;
         let start = Instant::now();
-        schedule.finish(&mut out.result, t, &out.roi, self.detector.class_names(), self.ranger.camera());
+        schedule.finish(&mut out.result, t, &out.roi, self.detector.class_names(), self.ranger.camera(), frame);
         let track_ms = start.elapsed().as_secs_f64() * 1e3;
         out.result.timings_ms.ranging += track_ms;
         out.result.timings_ms.total += track_ms;

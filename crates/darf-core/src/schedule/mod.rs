@@ -500,9 +500,10 @@ impl Scheduler {
     }
 
     /// Last step: counts what ran (`result.ran`), tracks the frame's detections (searched where
-    /// `searched` is) and appends the coasting tracks. A confirmed track still without a
-    /// distance asks for an early depth pass.
-    pub fn finish(&mut self, result: &mut FrameResult, t: f64, searched: &Roi, class_names: &[String], camera: Option<&Camera>) {
+    /// `searched` is) and appends the coasting tracks; `frame` is the picture the detections
+    /// are of, whose objects the adaptive schedule aligns to carry their distances. A
+    /// confirmed track still without a distance asks for an early depth pass.
+    pub fn finish(&mut self, result: &mut FrameResult, t: f64, searched: &Roi, class_names: &[String], camera: Option<&Camera>, frame: &RgbImage) {
         self.last_t = Some(t);
         let ran = result.ran;
         let c = &mut self.counts;
@@ -528,6 +529,8 @@ impl Scheduler {
             class_names,
             camera,
             self.size.as_ref(),
+            // Only the adaptive schedule carries distances between depth frames.
+            (self.config.mode == ScheduleMode::Adaptive).then_some(frame),
         );
         if self.config.mode == ScheduleMode::Adaptive {
             let frame_h = result.height;

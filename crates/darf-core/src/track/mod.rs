@@ -19,6 +19,10 @@
 //! and such a first reading of a car coming into view must not hold its track once the box is
 //! whole.
 //!
+//! Between depth frames a track's distance is carried by its object's scale change: the
+//! picture in its box, aligned against the frame of its last measured distance (`align.rs`,
+//! [`TrackerConfig::align_scale`]), or the box's height where that fails.
+//!
 //! ```
 //! use darf_core::track::{TrackInput, Tracker, TrackerConfig};
 //! use darf_core::BBox;
@@ -50,6 +54,7 @@
 //! reported only while closing: at least [`TrackerConfig::min_closing_speed_mps`] where the
 //! distance is known, else a growth of at least [`TrackerConfig::min_expansion_rate`].
 
+mod align;
 pub(crate) mod assign;
 mod kalman;
 mod range;
@@ -62,8 +67,12 @@ use crate::error::{Error, Result};
 use crate::geometry::BBox;
 use crate::output::{FrameResult, RangedDetection};
 use crate::stats::median;
+use image::RgbImage;
 use kalman::BoxFilter;
 use range::RangeFilter;
+
+/// The least age an aligned scale's sigma is taken at, s (a frame at 10 fps).
+const MIN_ALIGN_AGE_S: f32 = 0.1;
 
 /// Measured distances a track's size constant keeps (see `Track::sizes`).
 const SIZE_READINGS: usize = 8;
@@ -134,6 +143,17 @@ pub struct TrackerConfig {
     /// provisional, as a size prior is: they range a track until its box is whole, they give no
     /// size constant, and the first whole box's distance restarts the filter.
     pub cut_sigma_rel: f32,
+    /// Carry distances between depth frames by the scale of the object's picture, aligned
+    /// against the frame of its last measured distance ([`align`]), rather than by its box's
+    /// height, where the alignment holds (a whole box, a picture that still matches).
+    pub align_scale: bool,
+    /// Sigma of an aligned scale, as a fraction: this much on the frame after its reference…
+    pub align_sigma_rel: f32,
+    /// …and this much more per second since (the picture turns and its background changes as
+    /// the object moves). Measured on KITTI 0000 against the labelled boxes' height ratios
+    /// (frames 0–70, 40–113 and 77–147, scheduled): median errors of 1.3 % a frame after the
+    /// reference to 2.7 % eight frames after, against 2.7–3.9 % for the detector's box.
+    pub align_sigma_rel_per_s: f32,
     /// Sigma of the camera's pitch about its mean over a carry (up to a keyframe interval),
     /// degrees: it moves the horizon, and so the distance a box's ground contact carries.
     /// KITTI 0000's inertial unit gives 0.16° about the 8-frame running mean.
@@ -165,6 +185,9 @@ impl Default for TrackerConfig {
             range_gate_sigma: 3.0,
             scale_sigma_rel: 0.06,
             cut_sigma_rel: 0.3,
+            align_scale: true,
+            align_sigma_rel: 0.018,
+            align_sigma_rel_per_s: 0.03,
             pitch_sigma_deg: 0.2,
             min_closing_speed_mps: 0.1,
             min_expansion_rate: 0.01,
@@ -208,6 +231,8 @@ impl TrackerConfig {
             ("range_accel_sigma", self.range_accel_sigma),
             ("scale_sigma_rel", self.scale_sigma_rel),
             ("cut_sigma_rel", self.cut_sigma_rel),
+            ("align_sigma_rel", self.align_sigma_rel),
+            ("align_sigma_rel_per_s", self.align_sigma_rel_per_s),
             ("ttc_warning_s", self.ttc_warning_s),
         ];
         for (name, v) in positive {
@@ -425,10 +450,57 @@ struct Track {
     carried: bool,
     /// Not looked for this frame: neither hit nor missed.
     coasting: bool,
+    /// The object's picture on the frame of its latest size constant, to carry its scale by.
+    reference: Option<Reference>,
     /// The latest matched detection's box.
     last_box: BBox,
     /// The latest matched detection's horizon.
     last_horizon: Option<Horizon>,
+}
+
+/// An object's picture at its latest measured distance ([`TrackerConfig::align_scale`]).
+#[derive(Debug, Clone)]
+struct Reference {
+    template: align::Template,
+    /// The (filtered) box height the picture had on the reference frame, px: the mean of the
+    /// predecessor's height carried there by its alignment and of each frame's box since,
+    /// divided by the scale aligned on it. A box's jitter is independent from frame to frame
+    /// while an alignment's error is not, so the mean holds the boxes' information and the
+    /// alignment's shape of the growth.
+    height: f64,
+    /// What `height` is worth, in boxes.
+    weight: f64,
+    /// Seconds since the reference frame.
+    age_s: f64,
+}
+
+impl Reference {
+    /// The box height now as the aligned `scale` carries it.
+    fn height_now(&self, scale: f32) -> f64 {
+        self.height * f64::from(scale)
+    }
+
+    /// The height carried to now by `scale`, and what it is worth in boxes: its boxes'
+    /// jitter (`box_sigma` each) averaged, beside the alignment's own error.
+    fn carried(&self, scale: f32, box_sigma: f32, config: &TrackerConfig) -> (f64, f64) {
+        let box_var = f64::from(box_sigma).powi(2);
+        let align_var = f64::from(align_sigma(self.age_s, config)).powi(2);
+        (self.height_now(scale), box_var / (box_var / self.weight.max(1.0) + align_var))
+    }
+
+    /// One more frame's box height `height_px`, seen at the aligned `scale`.
+    fn add_box(&mut self, height_px: f32, scale: f32) {
+        let h = f64::from(height_px) / f64::from(scale);
+        if h.is_finite() && h > 0.0 {
+            self.height = (self.height * self.weight + h) / (self.weight + 1.0);
+            self.weight += 1.0;
+        }
+    }
+}
+
+/// Sigma of a scale aligned `age_s` after its reference ([`TrackerConfig::align_sigma_rel`]).
+fn align_sigma(age_s: f64, config: &TrackerConfig) -> f32 {
+    config.align_sigma_rel + config.align_sigma_rel_per_s * (age_s as f32).max(MIN_ALIGN_AGE_S)
 }
 
 /// What one measured distance on a whole box says of the object, each `None` where it says
@@ -455,7 +527,7 @@ fn below_horizon(det: &TrackInput, bottom_y: f32) -> Option<f32> {
 
 
 impl Track {
-    fn new(det: &TrackInput, key: u64, config: &TrackerConfig) -> Option<Self> {
+    fn new(det: &TrackInput, key: u64, config: &TrackerConfig, frame: Option<&RgbImage>) -> Option<Self> {
         let mut track = Track {
             id: 0,
             key,
@@ -472,11 +544,13 @@ impl Track {
             offset_m: 0.0,
             carried: false,
             coasting: false,
+            reference: None,
             last_box: det.bbox,
             last_horizon: det.horizon,
         };
         let filtered = track.kf.bbox();
         track.add_size(det, filtered.height(), filtered.y2);
+        track.take_reference(det, frame, config, f64::from(filtered.height()), 1.0);
         track.take_prior(det);
         if let Some(z) = det.distance_m.filter(|_| det.cut.any()) {
             track.take_cut(z, config);
@@ -505,6 +579,14 @@ impl Track {
         }
     }
 
+    /// Keeps the object's picture in `det`'s box on `frame` where `det` gave a size constant,
+    /// with its box height then estimated at `height`, worth `weight` boxes.
+    fn take_reference(&mut self, det: &TrackInput, frame: Option<&RgbImage>, config: &TrackerConfig, height: f64, weight: f64) {
+        let measured = det.distance_m.is_some_and(|z| z.is_finite() && z > 0.0) && !det.cut.any();
+        let (Some(frame), true, true) = (frame, config.align_scale, measured) else { return };
+        self.reference = align::Template::capture(frame, &det.bbox).map(|template| Reference { template, height, weight, age_s: 0.0 });
+    }
+
     /// The distance the box carries, and its relative sigma: the box's jitter and the size
     /// constant's error, which shrinks with the readings behind it.
     ///
@@ -514,9 +596,15 @@ impl Track {
     /// and the ground contact by 1.65 % (the road is not flat, the camera pitches), and fused
     /// at the weights its error model gives it raised the smoothed distances' error from 4.4 to
     /// 5.4 %.
-    fn scaled_distance(&self, det: &TrackInput, config: &TrackerConfig) -> Option<(f32, f32)> {
+    fn scaled_distance(&self, det: &TrackInput, config: &TrackerConfig, aligned: Option<f32>) -> Option<(f32, f32)> {
         let filtered = self.kf.bbox();
         let constant = |pick: fn(&SizeReading) -> Option<f64>| median(self.sizes.iter().filter_map(pick).collect());
+        // Where the picture aligned, its scale since the reference carries the height.
+        let aligned = || {
+            let (reference, scale) = self.reference.as_ref().zip(aligned)?;
+            let k = constant(|r| r.height)?;
+            Some((k / reference.height_now(scale), align_sigma(reference.age_s, config)))
+        };
         // The (smoothed) height follows the scale unless the frame's top or bottom cuts the
         // box; then the detection's own width (the filter's aspect ratio adapts too slowly).
         let by_scale = match (det.cut.vertical, det.cut.horizontal) {
@@ -532,7 +620,7 @@ impl Track {
             let edge_sigma = config.scale_sigma_rel * filtered.height() / std::f32::consts::SQRT_2;
             Some((g / f64::from(below), edge_sigma.hypot(horizon_sigma) / below))
         };
-        let (z, jitter) = by_scale.or_else(by_ground)?;
+        let (z, jitter) = aligned().or(by_scale).or_else(by_ground)?;
         let z = (z + self.offset_m) as f32;
         let sigma = jitter.hypot(self.constant_sigma_rel(config));
         (z.is_finite() && z > 0.0).then_some((z, sigma))
@@ -599,6 +687,9 @@ impl Track {
 
     fn predict(&mut self, dt: f64, config: &TrackerConfig) {
         self.kf.predict(dt, self.status == Status::Lost);
+        if let Some(reference) = &mut self.reference {
+            reference.age_s += dt;
+        }
         if let Some(range) = &mut self.range {
             range.predict(dt, config.range_accel_sigma);
         }
@@ -612,13 +703,24 @@ impl Track {
 
     /// Takes a matched detection; returns the distance the box's scale carried when the
     /// detection had none.
-    fn hit(&mut self, det: &TrackInput, config: &TrackerConfig) -> Option<f32> {
+    fn hit(&mut self, det: &TrackInput, config: &TrackerConfig, frame: Option<&RgbImage>) -> Option<f32> {
         self.kf.update(&det.bbox);
         let measured = det.distance_m.filter(|z| z.is_finite() && *z > 0.0);
+        // The object's scale since its reference picture, where that aligns on a whole box.
+        let aligned = match (&mut self.reference, frame) {
+            (Some(reference), Some(frame)) if !det.cut.any() => {
+                let scale = reference.template.scale_in(frame, &det.bbox);
+                if let Some(scale) = scale {
+                    reference.add_box(self.kf.bbox().height(), scale);
+                }
+                scale
+            }
+            _ => None,
+        };
         // A cut box's distance is weak ([`TrackerConfig::cut_sigma_rel`]): its scale carries
         // the track beside it.
         let whole = measured.filter(|_| !det.cut.any());
-        let scaled = if whole.is_none() { self.scaled_distance(det, config) } else { None };
+        let scaled = if whole.is_none() { self.scaled_distance(det, config, aligned) } else { None };
         let prior = match (whole, scaled) {
             (Some(z), _) => {
                 self.measure(z, config.range_sigma_rel, config.range_gate_sigma, 0.0, config);
@@ -636,7 +738,15 @@ impl Track {
         }
         if whole.is_some() {
             let filtered = self.kf.bbox();
-            self.add_size(det, filtered.height(), filtered.y2);
+            // The height the aligned pictures carried here (this frame's box among them) is
+            // the size constant's and the next reference's.
+            let (height, weight) = self
+                .reference
+                .as_ref()
+                .zip(aligned)
+                .map_or((f64::from(filtered.height()), 1.0), |(r, scale)| r.carried(scale, config.scale_sigma_rel, config));
+            self.add_size(det, height as f32, filtered.y2);
+            self.take_reference(det, frame, config, height, weight);
         }
         self.last_box = det.bbox;
         self.last_horizon = det.horizon;
@@ -748,18 +858,20 @@ impl Tracker {
     /// Detections with a non-finite or empty box are ignored, as are non-finite or non-positive
     /// distances (the box is still tracked).
     pub fn update(&mut self, timestamp_s: f64, detections: &[TrackInput]) -> Vec<Option<TrackInfo>> {
-        self.update_searched(timestamp_s, detections, |_| true).0
+        self.update_searched(timestamp_s, detections, |_| true, None).0
     }
 
     /// One frame on which the detector looked only where `searched` says (a predicted box's
     /// centre in the searched region): a track that was not looked for is neither hit nor
-    /// missed, and comes back among the [`CoastingTrack`]s when it is confirmed. Otherwise as
-    /// [`update`](Self::update).
+    /// missed, and comes back among the [`CoastingTrack`]s when it is confirmed. With the
+    /// `frame` the detections are of, distances are carried by the objects' aligned pictures
+    /// ([`TrackerConfig::align_scale`]). Otherwise as [`update`](Self::update).
     pub fn update_searched(
         &mut self,
         timestamp_s: f64,
         detections: &[TrackInput],
         searched: impl Fn(&BBox) -> bool,
+        frame: Option<&RgbImage>,
     ) -> (Vec<Option<TrackInfo>>, Vec<CoastingTrack>) {
         let dt = self.step(timestamp_s);
         let Tracker { config, tracks, next_id, next_key, .. } = self;
@@ -825,7 +937,7 @@ impl Tracker {
         let mut scaled: Vec<Option<f32>> = vec![None; detections.len()];
         for (d, t) in det_track.iter().enumerate() {
             if let Some(t) = *t {
-                scaled[d] = tracks[t].hit(&detections[d], config);
+                scaled[d] = tracks[t].hit(&detections[d], config, frame);
             }
         }
         for (t, track) in tracks.iter_mut().enumerate().filter(|(t, _)| !track_hit[*t]) {
@@ -837,7 +949,7 @@ impl Tracker {
         }
         for &d in &high {
             if det_track[d].is_none() && detections[d].confidence >= config.new_track_confidence {
-                if let Some(track) = Track::new(&detections[d], *next_key, config) {
+                if let Some(track) = Track::new(&detections[d], *next_key, config, frame) {
                     *next_key += 1;
                     det_track[d] = Some(tracks.len());
                     tracks.push(track);
@@ -940,7 +1052,7 @@ impl Tracker {
     /// each detection keeps its per-frame distance as `distance_raw_m`, and a tracked one gets
     /// its id, the smoothed `distance_m`, closing speed and time to collision.
     pub fn track_result(&mut self, result: &mut FrameResult, fallback_s: f64) {
-        self.track_result_searched(result, fallback_s, |_| true, &[], None, None);
+        self.track_result_searched(result, fallback_s, |_| true, &[], None, None, None);
     }
 
     /// [`track_result`](Self::track_result) for a frame the detector saw only where `searched`
@@ -948,7 +1060,9 @@ impl Tracker {
     /// each confirmed track that was not looked for is appended from its prediction
     /// (`predicted: true`), its class named from `class_names`. With the `camera`, a box's
     /// ground contact carries its distance where its scale cannot; with `size`, a new track is
-    /// ranged by its class's size until a measured distance comes in.
+    /// ranged by its class's size until a measured distance comes in; with the `frame`, the
+    /// objects' aligned pictures carry their distances ([`Tracker::update_searched`]).
+    #[allow(clippy::too_many_arguments)]
     pub fn track_result_searched(
         &mut self,
         result: &mut FrameResult,
@@ -957,6 +1071,7 @@ impl Tracker {
         class_names: &[String],
         camera: Option<&Camera>,
         size: Option<&SizeRanging>,
+        frame: Option<&RgbImage>,
     ) {
         let t = result.timestamp_ms.map_or(fallback_s, |ms| ms / 1e3);
         let pitch_sigma = f64::from(self.config.pitch_sigma_deg).to_radians();
@@ -984,7 +1099,7 @@ impl Tracker {
             let (cx, cy) = b.centre();
             (0.0..w).contains(&cx) && (0.0..h).contains(&cy)
         };
-        let (infos, coasting) = self.update_searched(t, &inputs, |b| !in_frame(b) || searched(b));
+        let (infos, coasting) = self.update_searched(t, &inputs, |b| !in_frame(b) || searched(b), frame);
         for (det, info) in result.detections.iter_mut().zip(infos) {
             let Some(info) = info else { continue };
             det.distance_raw_m = det.distance_raw_m.or(info.scaled_distance_m);
@@ -1202,6 +1317,36 @@ mod tests {
     }
 
     #[test]
+    fn the_aligned_picture_carries_a_distance_that_a_box_growing_too_fast_would_not() {
+        // Approaching at 4 m/s, ranged on every 8th frame only; in between, the detector's box
+        // grows 2 % a frame faster than the object (it comes out from behind something).
+        let run = |align_scale: bool| {
+            let mut tracker = Tracker::new(TrackerConfig { align_scale, ..TrackerConfig::default() });
+            let mut worst = 0.0f32;
+            for k in 0..24 {
+                let t = k as f64 / FPS;
+                let z = 20.0 - 4.0 * t as f32;
+                let size = 1500.0 / z;
+                let frame = align::testing::scene(200.0, 150.0, size);
+                let since = (k % 8) as f32;
+                let bbox = align::testing::object_box(200.0, 150.0, size * (1.0 + 0.02 * since));
+                let ranged = k % 8 == 0;
+                let det = TrackInput { bbox, distance_m: ranged.then_some(z), ..car(200.0, 150.0, size, 0.9, None) };
+                let info = tracker.update_searched(t, &[det], |_| true, Some(&frame)).0[0];
+                if k >= 9 && !ranged {
+                    let scaled = info.and_then(|i| i.scaled_distance_m).expect("a carried distance");
+                    worst = worst.max((scaled / z - 1.0).abs());
+                }
+            }
+            worst
+        };
+        let aligned = run(true);
+        assert!(aligned < 0.04, "aligned: {aligned}");
+        let by_box = run(false);
+        assert!(by_box > 0.08, "by the box alone: {by_box}");
+    }
+
+    #[test]
     fn a_distance_read_on_a_cut_box_does_not_hold_the_track_once_its_box_is_whole() {
         // A car that overtakes comes into view at the frame's side, receding at 5 m/s; while
         // the side cuts its box the depth map reads its near corner, 45 % short. Ranged on
@@ -1326,17 +1471,17 @@ mod tests {
         let car_at = |k: usize| BBox::new(250.0 + 60.0 * k as f32, 200.0, 350.0 + 60.0 * k as f32, 260.0);
         for k in 0..5 {
             let mut r = result_with(k as f64 / FPS, 640, 360, &[car_at(k)]);
-            tracker.track_result_searched(&mut r, 0.0, |_| true, &[], None, None);
+            tracker.track_result_searched(&mut r, 0.0, |_| true, &[], None, None, None);
         }
         // Then the detector looks elsewhere: the track coasts while its box is in the frame...
         let mut r = result_with(0.5, 640, 360, &[]);
-        tracker.track_result_searched(&mut r, 0.0, |_| false, &["car".into()], None, None);
+        tracker.track_result_searched(&mut r, 0.0, |_| false, &["car".into()], None, None, None);
         assert_eq!(r.detections.len(), 1, "{:?}", r.detections);
         assert!(r.detections[0].predicted);
         // ...and is no longer reported once its predicted centre has left it.
         for k in 6..9 {
             let mut r = result_with(k as f64 / FPS, 640, 360, &[]);
-            tracker.track_result_searched(&mut r, 0.0, |_| false, &["car".into()], None, None);
+            tracker.track_result_searched(&mut r, 0.0, |_| false, &["car".into()], None, None, None);
             assert!(r.detections.is_empty(), "frame {k}: {:?}", r.detections);
         }
     }
