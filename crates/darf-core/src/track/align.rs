@@ -103,7 +103,7 @@ impl Window {
                 count_row[i] += 1;
             }
         }
-        if count.iter().any(|&c| c == 0) {
+        if count.contains(&0) {
             return None;
         }
         let data = sum.iter().zip(&count).map(|(s, &c)| s / c as f32).collect();
@@ -219,9 +219,8 @@ impl Template {
             }
             normalise(&mut warped)?;
             let mut g = Vector3::zeros();
-            for k in 0..n {
-                let e = warped[k] - self.values[k];
-                g += Vector3::from(self.steepest[k]) * e;
+            for ((w, t), row) in warped.iter().zip(&self.values).zip(&self.steepest) {
+                g += Vector3::from(*row) * (w - t);
             }
             let dp = self.hessian_inv * g;
             if !dp.iter().all(|d| d.is_finite()) {
