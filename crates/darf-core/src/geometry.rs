@@ -62,6 +62,11 @@ impl BBox {
         }
     }
 
+    /// Grown by `dx` on the left and right and `dy` on the top and bottom.
+    pub fn padded(&self, dx: f32, dy: f32) -> BBox {
+        BBox::new(self.x1 - dx, self.y1 - dy, self.x2 + dx, self.y2 + dy)
+    }
+
     /// The smallest box containing both.
     pub fn union(&self, other: &BBox) -> BBox {
         BBox {

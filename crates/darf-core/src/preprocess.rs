@@ -2,6 +2,11 @@
 
 use image::{imageops, RgbImage};
 
+/// Rec. 601 luma of an RGB pixel, grey levels.
+pub(crate) fn luma(rgb: &[u8]) -> f32 {
+    0.299 * f32::from(rgb[0]) + 0.587 * f32::from(rgb[1]) + 0.114 * f32::from(rgb[2])
+}
+
 /// How pixel values become tensor values: `(v · scale − mean) / std`, per channel.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Normalization {

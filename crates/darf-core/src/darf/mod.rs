@@ -242,7 +242,7 @@ impl DarfFilter {
                 if c.cut_px >= cfg.cut_min_px as usize {
                     let px = (b.width() * cfg.pad_ratio).max(cfg.pad_min_px);
                     let py = (b.height() * cfg.pad_ratio).max(cfg.pad_min_px);
-                    b = BBox::new(b.x1 - px, b.y1 - py, b.x2 + px, b.y2 + py);
+                    b = b.padded(px, py);
                 }
                 boxes.push(b.clamp(fw, fh));
             }

@@ -7,6 +7,7 @@
 //! the recent scores' median by `ratio` times their median absolute deviation (and by a floor
 //! of grey levels, so a static scene's sensor noise does not trigger).
 
+use crate::preprocess::luma;
 use std::collections::VecDeque;
 
 use image::RgbImage;
@@ -108,8 +109,7 @@ fn cells(frame: &RgbImage) -> Vec<f32> {
             let (mut sum, mut n) = (0.0f32, 0u32);
             for y in (y0..y1).step_by(sy as usize) {
                 for x in (x0..x1).step_by(sx as usize) {
-                    let p = frame.get_pixel(x, y).0;
-                    sum += 0.299 * f32::from(p[0]) + 0.587 * f32::from(p[1]) + 0.114 * f32::from(p[2]);
+                    sum += luma(&frame.get_pixel(x, y).0);
                     n += 1;
                 }
             }

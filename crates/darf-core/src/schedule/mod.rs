@@ -458,7 +458,7 @@ impl Scheduler {
                 let pad = |side: f32| (c.crop_pad * side).max(c.crop_sigmas * p.sigma_px);
                 let b = p.bbox;
                 let (px, py) = (pad(b.width()), pad(b.height()));
-                let bbox = BBox::new(b.x1 - px, b.y1 - py, b.x2 + px, b.y2 + py).clamp(w as f32, h as f32);
+                let bbox = b.padded(px, py).clamp(w as f32, h as f32);
                 // A tentative track is confirmed only by confident detections: full scale.
                 let scale = if p.track_id.is_none() { 1.0 } else { scale_for(b.height()) };
                 crops.push(Crop { bbox, scale });

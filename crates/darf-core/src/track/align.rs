@@ -14,6 +14,7 @@
 //! alias) and normalised to zero mean and unit variance, which absorbs exposure changes.
 
 use crate::geometry::BBox;
+use crate::preprocess::luma;
 use image::RgbImage;
 use nalgebra::{Matrix3, Vector3};
 
@@ -99,7 +100,7 @@ impl Window {
             let (sum_row, count_row) = (&mut sum[j * w..(j + 1) * w], &mut count[j * w..(j + 1) * w]);
             for &(px, i) in &columns {
                 let p = &line[px * 3..px * 3 + 3];
-                sum_row[i] += 0.299 * f32::from(p[0]) + 0.587 * f32::from(p[1]) + 0.114 * f32::from(p[2]);
+                sum_row[i] += luma(p);
                 count_row[i] += 1;
             }
         }
@@ -154,7 +155,7 @@ impl Template {
         let spacing = (height / SAMPLES_TALL).max(1.0);
         let (cx, cy) = bbox.centre();
         // The window reaches one sample past the template for its gradients.
-        let window = Window::of(frame, &grown(bbox, 0.0, 2.0 * spacing), spacing)?;
+        let window = Window::of(frame, &bbox.padded(2.0 * spacing, 2.0 * spacing), spacing)?;
         let (wcx, wcy) = window.to_window(cx, cy);
         let half_w = 0.5 * bbox.width() * (1.0 - 2.0 * INSET) / spacing;
         let half_h = 0.5 * height * (1.0 - 2.0 * INSET) / spacing;
@@ -206,7 +207,7 @@ impl Template {
         }
         // The current window at the reference's resolution relative to the object.
         let spacing = self.spacing * guess;
-        let window = Window::of(frame, &grown(bbox, MARGIN, 0.0), spacing)?;
+        let window = Window::of(frame, &bbox.padded(MARGIN * bbox.width(), MARGIN * bbox.height()), spacing)?;
         let (cx, cy) = bbox.centre();
         let (mut tx, mut ty) = window.to_window(cx, cy);
         let mut s = 1.0f32;
@@ -249,12 +250,6 @@ impl Template {
         let correlation = warped.iter().zip(&self.values).map(|(a, b)| a * b).sum::<f32>() / n as f32;
         (correlation >= MIN_CORRELATION).then_some(guess * s)
     }
-}
-
-/// `b` grown by `share` of its size plus `px` on each side.
-fn grown(b: &BBox, share: f32, px: f32) -> BBox {
-    let (dx, dy) = (share * b.width() + px, share * b.height() + px);
-    BBox::new(b.x1 - dx, b.y1 - dy, b.x2 + dx, b.y2 + dy)
 }
 
 /// Pictures to align, for the tests here and the tracker's.

@@ -291,6 +291,13 @@ pub struct Horizon {
     pub sigma_px: f32,
 }
 
+impl TrackInput {
+    /// The measured distance where it can give a size constant: usable, on a whole box.
+    fn whole_distance(&self) -> Option<f32> {
+        self.distance_m.filter(|z| z.is_finite() && *z > 0.0 && !self.cut.any())
+    }
+}
+
 /// Frame edges a box touches.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
 pub struct Cut {
@@ -561,7 +568,7 @@ impl Track {
     /// Takes a distance measured on a whole box into the size and ground constants, at the
     /// filter's (smoothed) box `height` and bottom `bottom_y`, and the detection's width.
     fn add_size(&mut self, det: &TrackInput, height: f32, bottom_y: f32) {
-        let Some(z) = det.distance_m.filter(|z| z.is_finite() && *z > 0.0 && !det.cut.any()) else { return };
+        let Some(z) = det.whole_distance() else { return };
         let offset = f64::from(det.centre_offset_m).max(0.0);
         let surface = f64::from(z) - offset;
         let k = |side: f32| Some(surface * f64::from(side)).filter(|k| *k > 0.0 && k.is_finite());
@@ -582,8 +589,7 @@ impl Track {
     /// Keeps the object's picture in `det`'s box on `frame` where `det` gave a size constant,
     /// with its box height then estimated at `height`, worth `weight` boxes.
     fn take_reference(&mut self, det: &TrackInput, frame: Option<&RgbImage>, config: &TrackerConfig, height: f64, weight: f64) {
-        let measured = det.distance_m.is_some_and(|z| z.is_finite() && z > 0.0) && !det.cut.any();
-        let (Some(frame), true, true) = (frame, config.align_scale, measured) else { return };
+        let (Some(frame), true, Some(_)) = (frame, config.align_scale, det.whole_distance()) else { return };
         self.reference = align::Template::capture(frame, &det.bbox).map(|template| Reference { template, height, weight, age_s: 0.0 });
     }
 
@@ -719,7 +725,7 @@ impl Track {
         };
         // A cut box's distance is weak ([`TrackerConfig::cut_sigma_rel`]): its scale carries
         // the track beside it.
-        let whole = measured.filter(|_| !det.cut.any());
+        let whole = det.whole_distance();
         let scaled = if whole.is_none() { self.scaled_distance(det, config, aligned) } else { None };
         let prior = match (whole, scaled) {
             (Some(z), _) => {
