@@ -125,8 +125,8 @@ pub struct TrackerConfig {
     /// speed is allowed to change.
     pub range_accel_sigma: f32,
     /// A measured distance further than this many sigmas from the track's prediction is taken
-    /// for an outlier and skipped (three in a row restart the distance filter); 0 turns the
-    /// gate off.
+    /// for an outlier and skipped; three in a row restart the distance filter (the distances a
+    /// track carries between depth frames do not break the run). 0 turns the gate off.
     pub range_gate_sigma: f32,
     /// Sigma of a distance carried by the box's scale change (`Z_ref · h_ref / h`, on frames
     /// without depth), as a fraction of the distance, beside the size constant's own error:
@@ -680,6 +680,14 @@ impl Track {
         self.take(z, sigma, gate, ago_s);
     }
 
+    /// A distance the size constant carried ([`RangeFilter::update_carried`]).
+    fn take_carried(&mut self, z: f32, sigma: f32, gate: f32) {
+        match &mut self.range {
+            Some(range) if !self.range_prior => range.update_carried(z, sigma, gate),
+            _ => self.take(z, sigma, gate, 0.0),
+        }
+    }
+
     /// A reading into the range filter: measured, carried or a prior's.
     fn take(&mut self, z: f32, sigma: f32, gate: f32, ago_s: f64) {
         match &mut self.range {
@@ -733,7 +741,7 @@ impl Track {
                 None
             }
             (None, Some((z, sigma))) => {
-                self.take(z, sigma, config.range_gate_sigma, 0.0);
+                self.take_carried(z, sigma, config.range_gate_sigma);
                 self.carried = true;
                 None
             }

@@ -10,7 +10,10 @@
 //! slid onto a neighbour, is off by tens of percent for a frame or two. Once the filter has a
 //! rate, a reading further than `gate_sigma` innovation sigmas from the prediction is skipped,
 //! and [`RESTART_AFTER`] such readings in a row restart the filter on the newest (the distance
-//! really did change, or the first readings were the odd ones).
+//! really did change, or the first readings were the odd ones). The distances a track carries
+//! between depth frames by its own size constant ([`RangeFilter::update_carried`]) say nothing
+//! new, so they do not break such a run: under a schedule that measures every 800 ms, the
+//! measurements are the run.
 
 use nalgebra::{Matrix2, RowVector2, Vector2};
 
@@ -74,6 +77,16 @@ impl RangeFilter {
     /// time (a depth map that came in late): it observes `Z − ago·Ż`, the state then, to first
     /// order (the process noise in between is left out: it is small over a frame or two).
     pub(super) fn update_ago(&mut self, z: f32, sigma_rel: f32, gate_sigma: f32, ago_s: f64) {
+        self.correct(z, sigma_rel, gate_sigma, ago_s, false);
+    }
+
+    /// [`update`](Self::update) with a distance the track carried from its own measurements:
+    /// taken alike, but an accepted one does not end a run of skipped measurements.
+    pub(super) fn update_carried(&mut self, z: f32, sigma_rel: f32, gate_sigma: f32) {
+        self.correct(z, sigma_rel, gate_sigma, 0.0, true);
+    }
+
+    fn correct(&mut self, z: f32, sigma_rel: f32, gate_sigma: f32, ago_s: f64, carried: bool) {
         let Some(zm) = usable(z) else { return };
         let ago = if ago_s.is_finite() { ago_s.max(0.0) } else { 0.0 };
         let h = RowVector2::new(1.0, -ago);
@@ -95,7 +108,9 @@ impl RangeFilter {
             }
             return;
         }
-        self.rejected = 0;
+        if !carried {
+            self.rejected = 0;
+        }
         let gain = ph / s;
         let x = self.x + gain * innovation;
         let p = self.p - gain * ph.transpose();
@@ -189,6 +204,31 @@ mod tests {
         assert_eq!(f.distance(), 10.0);
         assert_eq!(f.closing_speed(), None);
         assert!((f.since_update() - 0.4).abs() < 1e-9);
+    }
+
+    #[test]
+    fn carried_distances_do_not_end_a_run_of_measurements_that_disagree() {
+        let settled = || {
+            let mut f = RangeFilter::new(20.0, 0.05).unwrap();
+            for _ in 0..10 {
+                f.predict(0.1, 2.0);
+                f.update(20.0, 0.05, 3.0);
+            }
+            f
+        };
+        // Measured every 0.8 s, carried by the track's size constant in between: the third
+        // measurement that disagrees restarts the filter, though the carried distances agreed.
+        let mut f = settled();
+        for k in 0..17 {
+            f.predict(0.1, 2.0);
+            if k % 8 == 0 {
+                assert!((f.distance() - 20.0).abs() < 0.5, "reading {k}: {f:?}");
+                f.update(30.0, 0.05, 3.0);
+            } else {
+                f.update_carried(20.0, 0.05, 3.0);
+            }
+        }
+        assert_eq!(f.distance(), 30.0, "{f:?}");
     }
 
     #[test]
