@@ -176,6 +176,38 @@ fn an_object_that_appears_close_between_keyframes_is_detected_within_one_frame()
 }
 
 #[test]
+fn a_near_detection_too_weak_to_start_a_track_is_looked_at_again_on_the_next_frame() {
+    let frames = run(&kitti_video(), &[]);
+    let centre = |b: &Value| {
+        let f = |i: usize| b[i].as_f64().unwrap();
+        ((f(0) + f(2)) / 2.0, (f(1) + f(3)) / 2.0)
+    };
+    let mut weak = 0;
+    for pair in frames.windows(2) {
+        if ran(&pair[0]).1 != "full" || ran(&pair[1]).1 != "roi" {
+            continue;
+        }
+        for d in pair[0]["detections"].as_array().unwrap() {
+            // Between the tracker's high_confidence (0.5) and new_track_confidence (0.6), and
+            // near by the keyframe's depth map.
+            let c = d["confidence"].as_f64().unwrap();
+            let near = d["distance_raw_m"].as_f64().is_some_and(|z| z <= 25.0);
+            if !(d["track_id"].is_null() && (0.5..0.6).contains(&c) && near) {
+                continue;
+            }
+            weak += 1;
+            let (cx, cy) = centre(&d["bbox"]);
+            let looked = pair[1]["roi"]["boxes"].as_array().unwrap().iter().any(|r| {
+                let f = |i: usize| r[i].as_f64().unwrap();
+                (f(0)..=f(2)).contains(&cx) && (f(1)..=f(3)).contains(&cy)
+            });
+            assert!(looked, "frame {}: {} at {} m, {c:.2}, not looked at on the next frame: {}", pair[0]["frame"], d["class"], d["distance_raw_m"], pair[1]["roi"]);
+        }
+    }
+    assert!(weak >= 3, "KITTI 0000 has {weak} such detections");
+}
+
+#[test]
 fn eval_and_bench_report_the_cost_ratio() {
     let sequence = shared().join("data/kitti_tracking/0000");
     let out = darf_sub(&["eval", "kitti-tracking"], &[sequence.to_str().unwrap(), "--json", "-q", "--max-frames", "60", "--compare", "every-frame"]);

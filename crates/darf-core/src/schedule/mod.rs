@@ -19,7 +19,10 @@
 //!   `watch_ttc_s`, padded by their uncertainty, each at the smallest scale (down to
 //!   `min_crop_scale`) that keeps its object `crop_object_px` tall (tentative ones at full scale);
 //!   and the near components of the latest depth map (DARF's region, the thesis's method) that
-//!   no track explains, nearest first, up to `unexplained_max_share` of the frame. Far, slow
+//!   no track explains, nearest first, up to `unexplained_max_share` of the frame; on the frame
+//!   after a full-frame pass, its near detections too weak to start a track (scoring between
+//!   the tracker's `high_confidence` and `new_track_confidence`), which would otherwise wait
+//!   for the next keyframe however near they came. Far, slow
 //!   tracks coast on their prediction until the next keyframe and are reported with
 //!   `predicted: true`. Crops that would cost `max_crop_share` of a full-frame
 //!   pass or more become one.
@@ -255,6 +258,9 @@ pub struct Scheduler {
     last_depth_s: Option<f64>,
     last_full_s: Option<f64>,
     near: Vec<NearComponent>,
+    /// Near detections of the last full-frame pass that were too weak to start a track (but
+    /// strong enough to match one): looked at once more on the next frame.
+    weak: Vec<BBox>,
     /// The latest depth map, for drawing frames that have none of their own.
     depth: Option<Arc<DepthMap>>,
     jump: bool,
@@ -305,6 +311,7 @@ impl Scheduler {
             last_depth_s: None,
             last_full_s: None,
             near: Vec::new(),
+            weak: Vec::new(),
             depth: None,
             jump: false,
             wants_depth: false,
@@ -464,6 +471,12 @@ impl Scheduler {
                 crops.push(Crop { bbox, scale });
             }
         }
+        for b in self.weak.drain(..) {
+            let bbox = b.padded(c.crop_pad * b.width(), c.crop_pad * b.height()).clamp(w as f32, h as f32);
+            if !crops.iter().any(|c| c.bbox.intersection(&bbox) >= 0.5 * bbox.area()) {
+                crops.push(Crop { bbox, scale: 1.0 });
+            }
+        }
         let frame_area = w as f32 * h as f32;
         // Near components of the latest depth map that no track explains, nearest first,
         // within the budget: something new may have come close.
@@ -534,6 +547,19 @@ impl Scheduler {
         );
         if self.config.mode == ScheduleMode::Adaptive {
             let frame_h = result.height;
+            let tracker = self.tracker.config();
+            let weak = (tracker.high_confidence, tracker.new_track_confidence);
+            self.weak = if ran.detect == DetectPass::Full {
+                result
+                    .detections
+                    .iter()
+                    .filter(|d| d.track_id.is_none() && !d.predicted && d.confidence >= weak.0 && d.confidence < weak.1)
+                    .filter(|d| self.near_bound(None, d.class_id, &d.bbox, frame_h).is_none_or(|z| z <= self.config.watch_range_m))
+                    .map(|d| d.bbox)
+                    .collect()
+            } else {
+                Vec::new()
+            };
             self.wants_depth |= result.detections.iter().any(|d| {
                 let near = || self.near_bound(None, d.class_id, &d.bbox, frame_h).is_none_or(|z| z <= self.config.watch_range_m);
                 d.track_id.is_some() && !d.predicted && d.distance_m.is_none() && near()
@@ -558,6 +584,7 @@ impl Scheduler {
         self.last_depth_s = None;
         self.last_full_s = None;
         self.near.clear();
+        self.weak.clear();
         self.depth = None;
         self.jump = false;
         self.wants_depth = false;
