@@ -459,7 +459,7 @@ impl Scheduler {
         };
         let mut crops: Vec<Crop> = Vec::new();
         for p in self.tracker.predict(t) {
-            let near = self.near_bound(p.distance_m, p.class_id, &p.bbox, h).is_none_or(|z| z <= c.watch_range_m);
+            let near = self.may_be_near(p.distance_m, p.class_id, &p.bbox, h);
             let closing = p.ttc_s.is_some_and(|ttc| ttc <= c.watch_ttc_s);
             if near || closing {
                 let pad = |side: f32| (c.crop_pad * side).max(c.crop_sigmas * p.sigma_px);
@@ -554,15 +554,14 @@ impl Scheduler {
                     .detections
                     .iter()
                     .filter(|d| d.track_id.is_none() && !d.predicted && d.confidence >= weak.0 && d.confidence < weak.1)
-                    .filter(|d| self.near_bound(None, d.class_id, &d.bbox, frame_h).is_none_or(|z| z <= self.config.watch_range_m))
+                    .filter(|d| self.may_be_near(None, d.class_id, &d.bbox, frame_h))
                     .map(|d| d.bbox)
                     .collect()
             } else {
                 Vec::new()
             };
             self.wants_depth |= result.detections.iter().any(|d| {
-                let near = || self.near_bound(None, d.class_id, &d.bbox, frame_h).is_none_or(|z| z <= self.config.watch_range_m);
-                d.track_id.is_some() && !d.predicted && d.distance_m.is_none() && near()
+                d.track_id.is_some() && !d.predicted && d.distance_m.is_none() && self.may_be_near(None, d.class_id, &d.bbox, frame_h)
             });
         }
         if let Some(late) = self.late.as_mut().filter(|l| l.t == t && l.sightings.is_none()) {
@@ -575,6 +574,11 @@ impl Scheduler {
     /// near bound for its box; `None` where neither is known (it may be near).
     fn near_bound(&self, distance_m: Option<f32>, class_id: usize, bbox: &BBox, frame_h: u32) -> Option<f32> {
         distance_m.or_else(|| self.size.as_ref()?.near_bound(class_id, bbox, frame_h))
+    }
+
+    /// Whether an object may be within `watch_range_m` by [`near_bound`](Self::near_bound).
+    fn may_be_near(&self, distance_m: Option<f32>, class_id: usize, bbox: &BBox, frame_h: u32) -> bool {
+        self.near_bound(distance_m, class_id, bbox, frame_h).is_none_or(|z| z <= self.config.watch_range_m)
     }
 
     /// Starts the stream afresh (ids go on, see [`Tracker::reset`]).
