@@ -17,7 +17,9 @@
 //!   tracks that are near (within `watch_range_m`; without a distance, by their size's near
 //!   bound, or near where that is unknown) or closing with a time to collision under
 //!   `watch_ttc_s`, padded by their uncertainty, each at the smallest scale (down to
-//!   `min_crop_scale`) that keeps its object `crop_object_px` tall (tentative ones at full scale);
+//!   `min_crop_scale`) that keeps its object `crop_object_px` tall; and of tentative tracks
+//!   wherever they are, at full scale, for the `min_hits` frames that confirm them (a far object
+//!   is then already confirmed when it comes near);
 //!   and the near components of the latest depth map (DARF's region, the thesis's method) that
 //!   no track explains, nearest first, up to `unexplained_max_share` of the frame; on the frame
 //!   after a full-frame pass, its near detections too weak to start a track (scoring between
@@ -461,13 +463,17 @@ impl Scheduler {
         for p in self.tracker.predict(t) {
             let near = self.may_be_near(p.distance_m, p.class_id, &p.bbox, h);
             let closing = p.ttc_s.is_some_and(|ttc| ttc <= c.watch_ttc_s);
-            if near || closing {
+            // A tentative track, near or far, is confirmed only by `min_hits` frames in a row:
+            // left to the next keyframe it would start over there, and a far object coming
+            // near would be reported only two frames after it came within the watch range.
+            let tentative = p.track_id.is_none();
+            if near || closing || tentative {
                 let pad = |side: f32| (c.crop_pad * side).max(c.crop_sigmas * p.sigma_px);
                 let b = p.bbox;
                 let (px, py) = (pad(b.width()), pad(b.height()));
                 let bbox = b.padded(px, py).clamp(w as f32, h as f32);
                 // A tentative track is confirmed only by confident detections: full scale.
-                let scale = if p.track_id.is_none() { 1.0 } else { scale_for(b.height()) };
+                let scale = if tentative { 1.0 } else { scale_for(b.height()) };
                 crops.push(Crop { bbox, scale });
             }
         }
@@ -594,5 +600,99 @@ impl Scheduler {
         self.wants_depth = false;
         self.late = None;
         self.last_t = None;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::detect::InputShape;
+    use crate::output::{Ran, RangedDetection, RoiSummary, Timings};
+    use crate::ranging::selfcal::default_height_priors;
+    use crate::ranging::RangingInfo;
+
+    const W: u32 = 1242;
+    const H: u32 = 375;
+
+    fn frame_result(frame: u64, detect: DetectPass, detections: Vec<RangedDetection>) -> FrameResult {
+        FrameResult {
+            frame,
+            source: "test".into(),
+            timestamp_ms: None,
+            width: W,
+            height: H,
+            roi: RoiSummary { boxes: Vec::new(), fraction: 0.0 },
+            detections,
+            ranging: RangingInfo { method: "size".into(), model: None, statistic: None, fallback_from: None, road_fit: None, camera: None },
+            ran: Ran { depth: false, depth_frame: None, detect },
+            timings_ms: Timings::default(),
+        }
+    }
+
+    fn car(bbox: BBox, confidence: f32) -> RangedDetection {
+        RangedDetection {
+            class_id: 2,
+            class: "car".into(),
+            confidence,
+            bbox,
+            relative_depth: f32::NAN,
+            distance_m: None,
+            distance_raw_m: None,
+            distance_sigma_m: None,
+            track_id: None,
+            closing_speed_mps: None,
+            ttc_s: None,
+            ttc_source: None,
+            predicted: false,
+            centre_offset_m: 0.0,
+        }
+    }
+
+    /// A car first seen on a keyframe beyond the watch range is looked at on the frames after
+    /// it, where its tentative track is confirmed, and not once it is.
+    #[test]
+    fn a_far_new_object_is_looked_at_until_its_track_is_confirmed() {
+        let names: Vec<String> = ["person", "bicycle", "car"].iter().map(|s| s.to_string()).collect();
+        let size = SizeRanging::new(721.5, &default_height_priors(), &names);
+        let pricing = CropPricing::new(InputShape::Dynamic { stride: 32 }, W, H, 640);
+        // 20 px tall: about 54 m by a car's height, over 40 m even two sigmas nearer.
+        let b = BBox::new(600.0, 170.0, 636.0, 190.0);
+        assert!(size.near_bound(2, &b, H).is_some_and(|z| z > 40.0));
+        let config = ScheduleConfig::default();
+        let tracker = TrackerConfig::default();
+        let mut s = Scheduler::new(&config, &tracker);
+        let picture = RgbImage::new(W, H);
+        let mut ids = Vec::new();
+        for (i, t) in [0.0, 0.1, 0.2, 0.3].into_iter().enumerate() {
+            s.wants_depth(t, &picture, "test").unwrap();
+            let plan = s.plan_detect(t, &pricing, Some(size.clone()));
+            let (cx, cy) = b.centre();
+            let detect = match &plan {
+                DetectPlan::Full => DetectPass::Full,
+                DetectPlan::Crops(crops) => {
+                    // Looked at while tentative (frames 1 and 2), left to coast once confirmed.
+                    let looked = crops.iter().any(|c| (c.bbox.x1..c.bbox.x2).contains(&cx) && (c.bbox.y1..c.bbox.y2).contains(&cy));
+                    assert_eq!(looked, i < 3, "frame {i}: {crops:?}");
+                    DetectPass::Roi
+                }
+                DetectPlan::None => {
+                    assert_eq!(i, 3, "frame {i}: the tentative track was not looked at");
+                    DetectPass::None
+                }
+                DetectPlan::Darf => unreachable!("the adaptive schedule plans no DARF pass"),
+            };
+            assert_eq!(detect == DetectPass::Full, i == 0, "frame {i}: {plan:?}");
+            let detections = if detect == DetectPass::None { Vec::new() } else { vec![car(b, 0.8)] };
+            // Where the detector looked: a track there that it did not see is missed.
+            let searched = match plan {
+                DetectPlan::Crops(crops) => Roi::from_boxes(crops.iter().map(|c| c.bbox).collect(), W, H),
+                DetectPlan::None => Roi::from_boxes(Vec::new(), W, H),
+                _ => Roi::full(W, H),
+            };
+            let mut result = frame_result(i as u64, detect, detections);
+            s.finish(&mut result, t, &searched, &names, None, &picture);
+            ids.push(result.detections.first().and_then(|d| d.track_id));
+        }
+        assert!(ids[..2].iter().all(Option::is_none) && ids[2].is_some() && ids[3] == ids[2], "{ids:?}");
     }
 }
