@@ -153,6 +153,29 @@ impl FrameResult {
     }
 }
 
+#[cfg(test)]
+impl RangedDetection {
+    /// A car (COCO class 2) detected at `bbox`, not yet ranged or tracked.
+    pub(crate) fn car(bbox: BBox, confidence: f32) -> Self {
+        RangedDetection {
+            class_id: 2,
+            class: "car".into(),
+            confidence,
+            bbox,
+            relative_depth: f32::NAN,
+            distance_m: None,
+            distance_raw_m: None,
+            distance_sigma_m: None,
+            track_id: None,
+            closing_speed_mps: None,
+            ttc_s: None,
+            ttc_source: None,
+            predicted: false,
+            centre_offset_m: 0.0,
+        }
+    }
+}
+
 mod nan_as_null {
     use serde::{Deserialize, Deserializer, Serializer};
 

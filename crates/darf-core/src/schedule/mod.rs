@@ -607,46 +607,11 @@ impl Scheduler {
 mod tests {
     use super::*;
     use crate::detect::InputShape;
-    use crate::output::{Ran, RangedDetection, RoiSummary, Timings};
+    use crate::output::{Ran, RangedDetection};
     use crate::ranging::selfcal::default_height_priors;
-    use crate::ranging::RangingInfo;
 
     const W: u32 = 1242;
     const H: u32 = 375;
-
-    fn frame_result(frame: u64, detect: DetectPass, detections: Vec<RangedDetection>) -> FrameResult {
-        FrameResult {
-            frame,
-            source: "test".into(),
-            timestamp_ms: None,
-            width: W,
-            height: H,
-            roi: RoiSummary { boxes: Vec::new(), fraction: 0.0 },
-            detections,
-            ranging: RangingInfo { method: "size".into(), model: None, statistic: None, fallback_from: None, road_fit: None, camera: None },
-            ran: Ran { depth: false, depth_frame: None, detect },
-            timings_ms: Timings::default(),
-        }
-    }
-
-    fn car(bbox: BBox, confidence: f32) -> RangedDetection {
-        RangedDetection {
-            class_id: 2,
-            class: "car".into(),
-            confidence,
-            bbox,
-            relative_depth: f32::NAN,
-            distance_m: None,
-            distance_raw_m: None,
-            distance_sigma_m: None,
-            track_id: None,
-            closing_speed_mps: None,
-            ttc_s: None,
-            ttc_source: None,
-            predicted: false,
-            centre_offset_m: 0.0,
-        }
-    }
 
     /// A car first seen on a keyframe beyond the watch range is looked at on the frames after
     /// it, where its tentative track is confirmed, and not once it is.
@@ -682,14 +647,15 @@ mod tests {
                 DetectPlan::Darf => unreachable!("the adaptive schedule plans no DARF pass"),
             };
             assert_eq!(detect == DetectPass::Full, i == 0, "frame {i}: {plan:?}");
-            let detections = if detect == DetectPass::None { Vec::new() } else { vec![car(b, 0.8)] };
+            let detections = if detect == DetectPass::None { Vec::new() } else { vec![RangedDetection::car(b, 0.8)] };
             // Where the detector looked: a track there that it did not see is missed.
             let searched = match plan {
                 DetectPlan::Crops(crops) => Roi::from_boxes(crops.iter().map(|c| c.bbox).collect(), W, H),
                 DetectPlan::None => Roi::from_boxes(Vec::new(), W, H),
                 _ => Roi::full(W, H),
             };
-            let mut result = frame_result(i as u64, detect, detections);
+            let mut result = FrameResult::with_detections(W, H, t * 1e3, detections);
+            result.ran = Ran { depth: false, depth_frame: None, detect };
             s.finish(&mut result, t, &searched, &names, None, &picture);
             ids.push(result.detections.first().and_then(|d| d.track_id));
         }

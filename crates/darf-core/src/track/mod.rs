@@ -1459,22 +1459,7 @@ mod tests {
 
     /// A frame result `w × h` with cars at these boxes, `t` seconds in.
     fn result_with(t: f64, w: u32, h: u32, boxes: &[BBox]) -> FrameResult {
-        let det = |b: &BBox| crate::output::RangedDetection {
-            class_id: 2,
-            class: "car".into(),
-            confidence: 0.9,
-            bbox: *b,
-            relative_depth: f32::NAN,
-            distance_m: None,
-            distance_raw_m: Some(10.0),
-            distance_sigma_m: None,
-            track_id: None,
-            closing_speed_mps: None,
-            ttc_s: None,
-            ttc_source: None,
-            predicted: false,
-            centre_offset_m: 0.0,
-        };
+        let det = |b: &BBox| crate::output::RangedDetection { distance_raw_m: Some(10.0), ..crate::output::RangedDetection::car(*b, 0.9) };
         FrameResult::with_detections(w, h, t * 1e3, boxes.iter().map(det).collect())
     }
 
