@@ -627,11 +627,11 @@ mod tests {
         let tracker = TrackerConfig::default();
         let mut s = Scheduler::new(&config, &tracker);
         let picture = RgbImage::new(W, H);
+        let (cx, cy) = b.centre();
         let mut ids = Vec::new();
         for (i, t) in [0.0, 0.1, 0.2, 0.3].into_iter().enumerate() {
             s.wants_depth(t, &picture, "test").unwrap();
             let plan = s.plan_detect(t, &pricing, Some(size.clone()));
-            let (cx, cy) = b.centre();
             let detect = match &plan {
                 DetectPlan::Full => DetectPass::Full,
                 DetectPlan::Crops(crops) => {

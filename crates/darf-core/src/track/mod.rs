@@ -688,7 +688,8 @@ impl Track {
         }
     }
 
-    /// A reading into the range filter: measured, carried or a prior's.
+    /// A reading into the range filter: measured or a prior's (carried ones come through
+    /// [`take_carried`](Self::take_carried), which falls back on this where there is no filter to carry).
     fn take(&mut self, z: f32, sigma: f32, gate: f32, ago_s: f64) {
         match &mut self.range {
             Some(range) if !self.range_prior => range.update_ago(z, sigma, gate, ago_s),
