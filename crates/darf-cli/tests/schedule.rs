@@ -177,13 +177,14 @@ fn an_object_that_appears_close_between_keyframes_is_detected_within_one_frame()
 
 #[test]
 fn a_near_detection_too_weak_to_start_a_track_is_looked_at_again_on_the_next_frame() {
-    let frames = run(&kitti_video(), &[]);
     let centre = |b: &Value| {
         let f = |i: usize| b[i].as_f64().unwrap();
         ((f(0) + f(2)) / 2.0, (f(1) + f(3)) / 2.0)
     };
     let mut weak = 0;
-    for pair in frames.windows(2) {
+    // Started two frames later, the keyframes fall on other frames and find other such boxes.
+    let frames: Vec<Vec<Value>> = ["0", "2"].iter().map(|start| run(&kitti_video(), &["--start", start])).collect();
+    for pair in frames.iter().flat_map(|f| f.windows(2)) {
         if ran(&pair[0]).1 != "full" || ran(&pair[1]).1 != "roi" {
             continue;
         }
@@ -204,7 +205,7 @@ fn a_near_detection_too_weak_to_start_a_track_is_looked_at_again_on_the_next_fra
             assert!(looked, "frame {}: {} at {} m, {c:.2}, not looked at on the next frame: {}", pair[0]["frame"], d["class"], d["distance_raw_m"], pair[1]["roi"]);
         }
     }
-    assert!(weak >= 3, "KITTI 0000 has {weak} such detections");
+    assert!(weak >= 3, "KITTI 0000 has {weak} such detections from the two starts");
 }
 
 #[test]

@@ -84,8 +84,10 @@ fn eval_kitti_tracking_scores_a_cut_off_video_on_the_frames_it_has() {
     let frames = v["frames"].as_u64().unwrap();
     assert!((10..154).contains(&frames), "{frames} frames scored");
     assert!(v["broke_off"].as_str().is_some_and(|b| b.contains(&format!("after {frames} frame"))), "{v}");
-    // Labels past the break are not counted as misses: recall stays that of the frames run.
-    assert!(v["recall"].as_f64().unwrap() > 0.3, "{v}");
+    // Labels past the break are not counted as misses: recall stays that of the frames run
+    // (about 0.3 on the first 42; with all 154 frames' 711 labels it would be under 0.06).
+    assert!(v["gt_objects"].as_u64().unwrap() < 711 / 2, "{v}");
+    assert!(v["recall"].as_f64().unwrap() > 0.2, "{v}");
 }
 
 #[test]

@@ -206,24 +206,33 @@ fn neighbours(x: usize, y: usize, width: usize, height: usize) -> impl Iterator<
 /// Merges boxes into their union wherever one crop would cost less than two, with each crop
 /// costing its area plus `box_cost` (frame pixels); boxes inside another always merge.
 pub fn merge_boxes(boxes: Vec<BBox>, box_cost: f32) -> Vec<BBox> {
-    merge_by_cost(boxes, |b| *b, |a, b| a.union(&b), box_cost)
+    merge_by_cost(boxes, |b| *b, |b| f64::from(b.area()), |a, b| a.union(&b), f64::from(box_cost))
 }
 
-/// [`merge_boxes`] for items that carry more than their box: `bbox` reads an item's box and
-/// `join` makes one item of two merged ones (its box their union). Sorted top to bottom, then
-/// left to right.
-pub fn merge_by_cost<T>(mut items: Vec<T>, bbox: impl Fn(&T) -> BBox, join: impl Fn(T, T) -> T, box_cost: f32) -> Vec<T> {
+/// [`merge_boxes`] for items that carry more than their box and may cost more than its area:
+/// `bbox` reads an item's box, `cost` what a run on it costs, and `join` makes one item of two
+/// merged ones (its box their union). Two items merge wherever one run on the joined item costs
+/// no more than a run on each, `run_cost` being what a run costs beyond its item's `cost`.
+/// Sorted top to bottom, then left to right.
+pub fn merge_by_cost<T: Copy>(
+    mut items: Vec<T>,
+    bbox: impl Fn(&T) -> BBox,
+    cost: impl Fn(&T) -> f64,
+    join: impl Fn(T, T) -> T,
+    run_cost: f64,
+) -> Vec<T> {
     let mut merged = true;
     while merged {
         merged = false;
         'outer: for i in 0..items.len() {
             for j in i + 1..items.len() {
-                let (a, b) = (bbox(&items[i]), bbox(&items[j]));
-                if a.union(&b).area() <= a.area() + b.area() + box_cost {
+                let (a, b) = (items[i], items[j]);
+                let joined = join(a, b);
+                if cost(&joined) <= cost(&a) + cost(&b) + run_cost {
                     // The union takes i's place, as the order of later merges depends on it.
-                    let b = items.swap_remove(j);
-                    let a = items.swap_remove(i);
-                    items.push(join(a, b));
+                    items.swap_remove(j);
+                    items.swap_remove(i);
+                    items.push(joined);
                     let last = items.len() - 1;
                     items.swap(i, last);
                     merged = true;
@@ -259,6 +268,21 @@ mod tests {
         assert_eq!(out, vec![BBox::new(0.0, 0.0, 30.0, 10.0), BBox::new(50.0, 50.0, 60.0, 60.0)]);
         let inside = merge_boxes(vec![BBox::new(0.0, 0.0, 10.0, 10.0), BBox::new(2.0, 2.0, 5.0, 5.0)], 0.0);
         assert_eq!(inside, vec![BBox::new(0.0, 0.0, 10.0, 10.0)]);
+    }
+
+    /// A crop run at a small scale (a near object) does not merge with a full-scale one beside
+    /// it where their union, at the larger scale, would cost more than both at their own.
+    #[test]
+    fn merges_by_each_items_own_cost() {
+        let cost = |c: &(BBox, f32)| f64::from(c.0.area() * c.1 * c.1);
+        let join = |a: (BBox, f32), b: (BBox, f32)| (a.0.union(&b.0), a.1.max(b.1));
+        let near = (BBox::new(0.0, 0.0, 100.0, 100.0), 0.3);
+        let far = (BBox::new(100.0, 0.0, 120.0, 20.0), 1.0);
+        // By area alone they would merge: 12 000 px of union against 10 400 px and a run's 2000.
+        assert_eq!(merge_boxes(vec![near.0, far.0], 2000.0).len(), 1);
+        assert_eq!(merge_by_cost(vec![near, far], |c| c.0, cost, join, 2000.0).len(), 2);
+        let out = merge_by_cost(vec![(near.0, 1.0), far], |c| c.0, cost, join, 2000.0);
+        assert_eq!(out, vec![(BBox::new(0.0, 0.0, 120.0, 100.0), 1.0)]);
     }
 
     /// Rows of a mask drawn with `#`.

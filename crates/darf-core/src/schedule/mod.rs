@@ -17,7 +17,8 @@
 //!   tracks that are near (within `watch_range_m`; without a distance, by their size's near
 //!   bound, or near where that is unknown) or closing with a time to collision under
 //!   `watch_ttc_s`, padded by their uncertainty, each at the smallest scale (down to
-//!   `min_crop_scale`) that keeps its object `crop_object_px` tall; and of tentative tracks
+//!   `min_crop_scale`) that keeps its object `crop_object_px` tall (two crops merge where one
+//!   run over their union, at the larger scale, costs less than two); and of tentative tracks
 //!   wherever they are, at full scale, for the `min_hits` frames that confirm them (a far object
 //!   is then already confirmed when it comes near);
 //!   and the near components of the latest depth map (DARF's region, the thesis's method) that
@@ -119,14 +120,16 @@ pub struct ScheduleConfig {
     pub crop_sigmas: f32,
     /// A track's crop runs at a reduced scale where its object would still be this many
     /// network pixels tall (near objects are large); 0 keeps the full frame's scale. A crop
-    /// merged with another runs at the larger of their scales, which is most of the time on
-    /// street video: alone, YOLOv8n missed 31 of 78 near KITTI objects at 32 px, 4 at 48 and
-    /// none at 64, yet 48 or 64 here measured worse on KITTI 0000 (more cost, less recall).
+    /// merged with another runs at the larger of their scales, so crops merge only where that
+    /// run costs less than one at each crop's own scale. Alone, YOLOv8n missed 31 of 78 near
+    /// KITTI objects at 32 px, 4 at 48 and none at 64: at 32, crops left at their own scale
+    /// kept 83 % of the near objects every frame's pass found in the Dhaka clip (see the README).
     pub crop_object_px: f32,
     /// The least scale a crop runs at, relative to the full frame's.
     pub min_crop_scale: f32,
     /// What one more detector run costs, in frame pixels of crop at the full frame's scale: crops
-    /// merge where one run over their union costs less than two. Measured on 2 cores, YOLOv8n
+    /// merge where one run over their union (at the larger of their scales) costs less than
+    /// two. Measured on 2 cores, YOLOv8n
     /// costs about 0.8 ms a run plus 0.14 ms per thousand input pixels, so this is generous;
     /// 20 000 to 120 000 made no measurable difference on KITTI 0000.
     pub run_cost_px: f32,
@@ -157,7 +160,7 @@ impl Default for ScheduleConfig {
             watch_ttc_s: 4.0,
             crop_pad: 0.25,
             crop_sigmas: 3.0,
-            crop_object_px: 32.0,
+            crop_object_px: 48.0,
             min_crop_scale: 0.3,
             run_cost_px: 60_000.0,
             max_crop_share: 0.8,
@@ -508,7 +511,10 @@ impl Scheduler {
         }
         // A merged crop runs at the larger scale of the two, so neither object is seen worse.
         let join = |a: Crop, b: Crop| Crop { bbox: a.bbox.union(&b.bbox), scale: a.scale.max(b.scale) };
-        let crops = merge_by_cost(crops, |c| c.bbox, join, c.run_cost_px);
+        // At the larger scale, a union can cost more than both crops at their own: a near car's
+        // small-scale crop is not run at full scale for the sake of a far object beside it.
+        let run_px = f64::from(c.run_cost_px * base * base);
+        let crops = merge_by_cost(crops, |c| c.bbox, |c| pricing.crop_at(&c.bbox, c.scale) as f64, join, run_px);
         let cost: u64 = crops.iter().map(|c| pricing.crop_at(&c.bbox, c.scale)).sum();
         tracing::debug!(?crops, cost, full = pricing.full(), "crops");
         if cost as f64 >= f64::from(c.max_crop_share) * pricing.full() as f64 {
