@@ -123,15 +123,16 @@ pub struct ScheduleConfig {
     /// merged with another runs at the larger of their scales, so crops merge only where that
     /// run costs less than one at each crop's own scale. Alone, YOLOv8n missed 31 of 78 near
     /// KITTI objects at 32 px, 4 at 48 and none at 64: at 32, crops left at their own scale
-    /// kept 83 % of the near objects every frame's pass found in the Dhaka clip (see the README).
+    /// found 83 % of the confident near detections every frame's pass made in the Dhaka clip
+    /// (see the README).
     pub crop_object_px: f32,
     /// The least scale a crop runs at, relative to the full frame's.
     pub min_crop_scale: f32,
     /// What one more detector run costs, in frame pixels of crop at the full frame's scale: crops
     /// merge where one run over their union (at the larger of their scales) costs less than
-    /// two. Measured on 2 cores, YOLOv8n
-    /// costs about 0.8 ms a run plus 0.14 ms per thousand input pixels, so this is generous;
-    /// 20 000 to 120 000 made no measurable difference on KITTI 0000.
+    /// two. Measured on 2 cores, YOLOv8n costs about 0.8 ms a run plus 0.14 ms per thousand
+    /// input pixels, so this is generous; 20 000 to 120 000 made no measurable difference on
+    /// KITTI 0000.
     pub run_cost_px: f32,
     /// Crops costing this share of a full-frame pass or more run as one full-frame pass.
     pub max_crop_share: f32,
