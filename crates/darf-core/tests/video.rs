@@ -68,9 +68,8 @@ fn fragmented_portrait_dhaka_video_decodes_all_306() {
 
 #[test]
 fn a_text_file_is_not_a_video() {
-    let dir = std::env::temp_dir().join(format!("darf-video-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
-    let path = dir.join("notes.mp4");
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("notes.mp4");
     std::fs::write(&path, "this is plain text, not a video\n".repeat(20)).unwrap();
     let err = VideoReader::open(path.to_str().unwrap(), VideoOptions::default()).err().expect("refused").to_string();
     assert!(err.contains("notes.mp4") && err.contains("not a video"), "{err}");
@@ -81,9 +80,8 @@ fn a_text_file_is_not_a_video() {
 #[test]
 fn a_truncated_file_yields_its_frames_then_the_error() {
     let bytes = std::fs::read(video("kitti_tracking/0000/video.mp4")).unwrap();
-    let dir = std::env::temp_dir().join(format!("darf-video-trunc-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
-    let path = dir.join("half.mp4");
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("half.mp4");
     std::fs::write(&path, &bytes[..bytes.len() / 2]).unwrap();
     let (frames, _, error) = decode(path.to_str().unwrap());
     assert!(frames.len() > 20 && frames.len() < 154, "{} frames", frames.len());
@@ -92,9 +90,8 @@ fn a_truncated_file_yields_its_frames_then_the_error() {
 
 #[test]
 fn written_mp4_decodes_back_at_its_size_and_rate() {
-    let dir = std::env::temp_dir().join(format!("darf-video-write-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
-    let path = dir.join("out.mp4");
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("out.mp4");
     let mut writer = darf_core::video::VideoWriter::create(&path, 320, 240, 25.0).unwrap();
     for i in 0..30u8 {
         let frame = image::RgbImage::from_pixel(320, 240, image::Rgb([i * 8, 100, 200 - i * 4]));
@@ -109,10 +106,8 @@ fn written_mp4_decodes_back_at_its_size_and_rate() {
     assert_in_order(&frames, 25.0);
 }
 
-/// Transcodes the first frames of `test_video.mp4` with the `ffmpeg` command-line tool.
-fn transcode(name: &str, args: &[&str]) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("darf-video-codecs-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
+/// Transcodes the first frames of `test_video.mp4` into `dir` with the `ffmpeg` command-line tool.
+fn transcode(dir: &Path, name: &str, args: &[&str]) -> PathBuf {
     let out = dir.join(name);
     let status = std::process::Command::new("ffmpeg")
         .args(["-v", "error", "-y", "-i", &video("video/test_video.mp4"), "-frames:v", "10", "-an"])
@@ -135,10 +130,11 @@ fn every_container_and_codec_ffmpeg_reads() {
         ("vp9.webm", "vp9", vec!["-c:v", "libvpx-vp9", "-deadline", "realtime", "-cpu-used", "8"]),
         ("av1.mkv", "av1", vec!["-c:v", "libaom-av1", "-cpu-used", "8", "-row-mt", "1"]),
     ];
+    let dir = tempfile::tempdir().unwrap();
     for (name, codec, args) in cases {
         let mut all: Vec<&str> = small.to_vec();
         all.extend(args);
-        let path = transcode(name, &all);
+        let path = transcode(dir.path(), name, &all);
         let reader = VideoReader::open(path.to_str().unwrap(), VideoOptions::default()).unwrap();
         assert_eq!(reader.info().codec, codec, "{name}");
         let (frames, failed, error) = decode(path.to_str().unwrap());
@@ -150,7 +146,8 @@ fn every_container_and_codec_ffmpeg_reads() {
 
 #[test]
 fn the_display_rotation_is_applied() {
-    let path = transcode("rotated.mp4", &["-c", "copy", "-metadata:s:v:0", "rotate=90"]);
+    let dir = tempfile::tempdir().unwrap();
+    let path = transcode(dir.path(), "rotated.mp4", &["-c", "copy", "-metadata:s:v:0", "rotate=90"]);
     let reader = VideoReader::open(path.to_str().unwrap(), VideoOptions::default()).unwrap();
     assert_eq!((reader.info().width, reader.info().height), (720, 1280));
     let first = reader
