@@ -514,9 +514,10 @@ impl Scheduler {
         let join = |a: Crop, b: Crop| Crop { bbox: a.bbox.union(&b.bbox), scale: a.scale.max(b.scale) };
         // At the larger scale, a union can cost more than both crops at their own: a near car's
         // small-scale crop is not run at full scale for the sake of a far object beside it.
+        let price = |c: &Crop| pricing.crop_at(&c.bbox, c.scale);
         let run_px = f64::from(c.run_cost_px * base * base);
-        let crops = merge_by_cost(crops, |c| c.bbox, |c| pricing.crop_at(&c.bbox, c.scale) as f64, join, run_px);
-        let cost: u64 = crops.iter().map(|c| pricing.crop_at(&c.bbox, c.scale)).sum();
+        let crops = merge_by_cost(crops, |c| c.bbox, |c| price(c) as f64, join, run_px);
+        let cost: u64 = crops.iter().map(price).sum();
         tracing::debug!(?crops, cost, full = pricing.full(), "crops");
         if cost as f64 >= f64::from(c.max_crop_share) * pricing.full() as f64 {
             DetectPlan::Full
