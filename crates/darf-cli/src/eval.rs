@@ -48,6 +48,12 @@ struct TrackingArgs {
     /// its scores: the schedule's passes fall on other frames from another start.
     #[arg(long, value_name = "FRAMES", value_delimiter = ',')]
     offsets: Vec<u64>,
+
+    /// Run up to this many frames before each run's start through the pipeline unscored, so
+    /// that the part is scored with its tracks and schedule already under way, as inside a
+    /// longer drive, rather than from a cold start on its first frame.
+    #[arg(long, value_name = "FRAMES", default_value_t = 0)]
+    warm_up: u64,
 }
 
 #[derive(Debug, clap::Args)]
@@ -166,11 +172,11 @@ fn kitti_tracking(args: TrackingArgs) -> Result<std::process::ExitCode> {
     config.camera = None;
 
     let score = |start: u64| -> Result<TrackingCostReport> {
-        let mut report = score_sequence(common, start, &config, &sequence, &labels, &camera)?;
+        let mut report = score_sequence(common, start, args.warm_up, &config, &sequence, &labels, &camera)?;
         if let Some(mode) = args.compare {
             let mut other = config.clone();
             other.schedule.mode = mode;
-            let other = score_sequence(common, start, &other, &sequence, &labels, &camera)?;
+            let other = score_sequence(common, start, args.warm_up, &other, &sequence, &labels, &camera)?;
             report.compare = Some(Box::new(Comparison { paired: paired(&report.accuracy, &other.accuracy), report: other }));
         }
         Ok(report)
@@ -265,17 +271,21 @@ impl OffsetsReport {
     }
 }
 
-/// One run of the configured pipeline over the sequence from frame `start`, scored.
+/// One run of the configured pipeline over the sequence from frame `start`, scored, after up to
+/// `warm_up` frames before it run unscored.
+#[allow(clippy::too_many_arguments)]
 fn score_sequence(
     args: &CommonArgs,
     start: u64,
+    warm_up: u64,
     config: &darf_core::Config,
     sequence: &Sequence,
     labels: &[darf_core::eval::kitti::TrackLabel],
     camera: &Camera,
 ) -> Result<TrackingCostReport> {
     let video = sequence.video.to_string_lossy().into_owned();
-    let selection = Selection { start, every: 1, max: args.max_frames.map(|n| n as u64) };
+    let first = start.saturating_sub(warm_up);
+    let selection = Selection { start: first, every: 1, max: args.max_frames.map(|n| n as u64 + (start - first)) };
     let (info, items) = source::open(&video, selection, Duration::from_secs(10), Arc::new(AtomicBool::new(false)))?;
     let mut pipeline = Pipeline::new(config).context("loading models")?;
     if !args.self_calibrate {
@@ -315,7 +325,7 @@ fn score_sequence(
         })
         .flatten();
     let mut stream = darf_core::StreamPipeline::new(pipeline);
-    let run = track_frames(&mut stream, &video, frames, true, |r| {
+    let run = track_frames(&mut stream, &video, frames, true, start, |r| {
         bar.inc(1);
         bar.set_message(format!("frame {}", r.frame));
     })?;

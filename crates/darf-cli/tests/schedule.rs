@@ -271,6 +271,29 @@ fn eval_from_several_starts_reports_each_run_and_their_spread() {
 }
 
 #[test]
+fn eval_warmed_up_scores_only_its_part_with_the_tracks_already_under_way() {
+    let sequence = shared().join("data/kitti_tracking/0000");
+    // Frames 77 and 78: a car and the cyclist ahead, three labelled objects within 30 m.
+    let eval = |extra: &[&str]| -> Value {
+        let mut args = vec![sequence.to_str().unwrap(), "--json", "-q", "--start", "77", "--max-frames", "2"];
+        args.extend_from_slice(extra);
+        let out = darf_sub(&["eval", "kitti-tracking"], &args);
+        assert!(out.status.success(), "{}", stderr(&out));
+        serde_json::from_slice(&out.stdout).unwrap()
+    };
+    let (cold, warm) = (eval(&[]), eval(&["--warm-up", "20"]));
+    // The 20 frames before frame 77 ran but are neither scored nor counted.
+    for v in [&cold, &warm] {
+        assert!(v["frames"] == 2 && v["runs"]["frames"] == 2, "{v}");
+    }
+    // A cold start runs everything on its first frame and confirms its first tracks on its
+    // third; the warm one is 20 frames into the cadence, with its tracks confirmed.
+    assert!(cold["runs"]["depth"] == 1 && cold["runs"]["detect_full"] == 1, "{cold}");
+    assert_eq!(cold["near_recall"].as_f64(), Some(0.0), "{cold}");
+    assert_eq!(warm["near_recall"].as_f64(), Some(1.0), "{warm}");
+}
+
+#[test]
 fn depth_beside_the_frames_comes_in_a_frame_later_and_keeps_every_frame() {
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("out.jsonl");

@@ -352,14 +352,16 @@ pub struct TrackRun {
 /// schedules and tracks them), for [`crate::eval::mot::evaluate_tracking`] (`source` names them in
 /// errors): one [`TrackedFrame`] per frame given (its tracked detections only, at the frame's own
 /// timestamp), in the same order. With `time_detector`, the full-frame detector alone is timed on
-/// every frame too, interleaved, for the cost ratio. `progress` sees each frame's result. A frame
-/// left out (one that could not be decoded) is simply a longer step for the tracker and a frame
-/// the evaluation does not score.
+/// every frame too, interleaved, for the cost ratio. Frames before index `scored_from` warm the
+/// stream up: they run, but are neither returned nor counted in the costs. `progress` sees each
+/// frame's result. A frame left out (one that could not be decoded) is simply a longer step for
+/// the tracker and a frame the evaluation does not score.
 pub fn track_frames(
     stream: &mut StreamPipeline,
     source: &str,
     frames: impl IntoIterator<Item = (u64, f64, RgbImage)>,
     time_detector: bool,
+    scored_from: u64,
     mut progress: impl FnMut(&FrameResult),
 ) -> Result<TrackRun> {
     let mut out = Vec::new();
@@ -368,8 +370,17 @@ pub fn track_frames(
     let thresholds = stream.config().detector.thresholds();
     let imgsz = stream.config().detector.imgsz;
     let options = FrameOptions::default();
+    // What ran on the warm-up frames, left out of the counts.
+    let mut counts_before = None;
     for (index, timestamp_ms, image) in frames {
         let t = timestamp_ms / 1e3;
+        if index < scored_from {
+            let mut output = stream.process(&image, index, t, source, &options)?;
+            output.result.timestamp_ms = Some(timestamp_ms);
+            progress(&output.result);
+            continue;
+        }
+        counts_before.get_or_insert_with(|| stream.scheduler().counts());
         let start = Instant::now();
         let mut output = stream.process(&image, index, t, source, &options)?;
         wall.push(start.elapsed().as_secs_f64() * 1e3);
@@ -394,7 +405,7 @@ pub fn track_frames(
         depth_ms_per_frame: depth_ms / n,
         p95_frame_wall_ms: p95,
         max_frame_wall_ms: wall.last().copied().unwrap_or(0.0),
-        counts: stream.scheduler().counts(),
+        counts: stream.scheduler().counts().since(counts_before.unwrap_or_default()),
     })
 }
 

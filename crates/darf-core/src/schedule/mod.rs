@@ -244,6 +244,20 @@ pub struct ScheduleCounts {
     pub jumps: u64,
 }
 
+impl ScheduleCounts {
+    /// What ran since `earlier`, a count taken before on the same stream.
+    pub fn since(self, earlier: ScheduleCounts) -> ScheduleCounts {
+        ScheduleCounts {
+            frames: self.frames.saturating_sub(earlier.frames),
+            depth: self.depth.saturating_sub(earlier.depth),
+            detect_full: self.detect_full.saturating_sub(earlier.detect_full),
+            detect_roi: self.detect_roi.saturating_sub(earlier.detect_roi),
+            detect_none: self.detect_none.saturating_sub(earlier.detect_none),
+            jumps: self.jumps.saturating_sub(earlier.jumps),
+        }
+    }
+}
+
 /// A DARF component of the latest depth map, with its nearest depth value's nearness.
 #[derive(Debug, Clone, Copy)]
 struct NearComponent {
