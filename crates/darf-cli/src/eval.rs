@@ -273,7 +273,6 @@ impl OffsetsReport {
 
 /// One run of the configured pipeline over the sequence from frame `start`, scored, after up to
 /// `warm_up` frames before it run unscored.
-#[allow(clippy::too_many_arguments)]
 fn score_sequence(
     args: &CommonArgs,
     start: u64,

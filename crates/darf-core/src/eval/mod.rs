@@ -374,16 +374,19 @@ pub fn track_frames(
     let mut counts_before = None;
     for (index, timestamp_ms, image) in frames {
         let t = timestamp_ms / 1e3;
-        if index < scored_from {
-            let mut output = stream.process(&image, index, t, source, &options)?;
-            output.result.timestamp_ms = Some(timestamp_ms);
-            progress(&output.result);
-            continue;
+        let scored = index >= scored_from;
+        if scored {
+            counts_before.get_or_insert_with(|| stream.scheduler().counts());
         }
-        counts_before.get_or_insert_with(|| stream.scheduler().counts());
         let start = Instant::now();
         let mut output = stream.process(&image, index, t, source, &options)?;
-        wall.push(start.elapsed().as_secs_f64() * 1e3);
+        let wall_ms = start.elapsed().as_secs_f64() * 1e3;
+        output.result.timestamp_ms = Some(timestamp_ms);
+        progress(&output.result);
+        if !scored {
+            continue;
+        }
+        wall.push(wall_ms);
         pipeline_ms += output.result.timings_ms.total;
         depth_ms += output.result.timings_ms.depth;
         if time_detector {
@@ -391,8 +394,6 @@ pub fn track_frames(
             detect_full(stream.detector(), &image, imgsz, &thresholds)?;
             detector_ms += start.elapsed().as_secs_f64() * 1e3;
         }
-        output.result.timestamp_ms = Some(timestamp_ms);
-        progress(&output.result);
         out.push(TrackedFrame::from_result(&output.result, t));
     }
     let n = out.len().max(1) as f64;
