@@ -3,8 +3,8 @@
 #
 # The library comes from the `onnxruntime` wheel on PyPI (the only source reachable offline
 # through a package mirror) at the version matching ort's API level, and lands in
-# `.darf/onnxruntime/`, where darf looks for it. `ORT_DYLIB_PATH` overrides the location. On an
-# x86-64 CPU without VNNI it also makes the depth net's int8 copy for it in `.darf/models/`.
+# `.darf/onnxruntime/`, where darf looks for it. `ORT_DYLIB_PATH` overrides the location. It also
+# picks the depth net's fastest accurate variant for this CPU into `.darf/models/`.
 set -euo pipefail
 
 ORT_VERSION="1.31.1"   # ort 2.0.0-rc.15 speaks ONNX Runtime API 31
@@ -21,29 +21,30 @@ fi
 tmp="$(mktemp -d)"
 trap 'rm -rf "$tmp"' EXIT
 
-# Where the CPU has no VNNI, ONNX Runtime's int8 kernels saturate on the shared int8 depth net:
-# make a copy quantized with 7-bit weights from the fp32 net (scripts/quantize_depth.py), which
-# darf takes there instead of the fp32 net. Optional: without it darf runs the fp32 net.
-quantize_depth() {
+# The depth net's variants (scripts/depth_variants.py: the shared fp32 and int8 nets, copies
+# with their last decoder stage at half resolution, copies quantized with 7-bit weights) are
+# checked on the labelled KITTI frames and timed on this CPU; the fastest that ranges as well
+# as the fp32 net becomes the preset's default. Optional: without it darf takes the shared nets.
+pick_depth() {
   local models="${DARF_MODELS:-$root/../shared/models}"
-  local frames="$root/../shared/data/kitti/image_2"
-  # The name darf looks for (runtime::DEPTH_REDUCED_RANGE_FILE).
-  local out="$root/.darf/models/rtmonodepth_s_dyn_int8_rr.onnx"
-  if [[ "$(uname -m)" != x86_64 || -f "$out" ]] || grep -qE 'avx512_vnni|avx_vnni' /proc/cpuinfo 2>/dev/null; then
+  local kitti="$root/../shared/data/kitti"
+  # The name darf looks for (runtime::DEPTH_SETUP_FILE).
+  local out="$root/.darf/models/rtmonodepth.onnx"
+  if [[ -f "$out" ]]; then
+    echo "Depth net for this CPU already in $out"
     return 0
   fi
-  if [[ ! -f "$models/rtmonodepth_s_dyn.onnx" || ! -d "$frames" ]]; then
-    echo "setup: no $models/rtmonodepth_s_dyn.onnx or $frames: the fp32 depth net serves this CPU"
+  if [[ ! -f "$models/rtmonodepth_s_dyn.onnx" || ! -d "$kitti/image_2" ]]; then
+    echo "setup: no $models/rtmonodepth_s_dyn.onnx or $kitti/image_2: darf takes the shared depth nets"
     return 0
   fi
-  echo "Quantizing the depth net for this CPU (no VNNI)..."
+  echo "Choosing the depth net for this CPU..."
   if "$python" -m pip install --quiet --disable-pip-version-check --target "$tmp/py" \
       --find-links "$tmp" "onnxruntime==$ORT_VERSION" onnx pillow \
-    && PYTHONPATH="$tmp/py" "$python" "$root/scripts/quantize_depth.py" \
-      "$models/rtmonodepth_s_dyn.onnx" "$frames" "$out"; then
-    echo "depth net for CPUs without VNNI in $out"
+    && PYTHONPATH="$tmp/py" "$python" "$root/scripts/depth_variants.py" "$models" "$kitti" "$root/.darf/models"; then
+    echo "depth net for this CPU in $out"
   else
-    echo "setup: quantizing the depth net failed; the fp32 depth net serves this CPU" >&2
+    echo "setup: choosing the depth net failed; darf takes the shared depth nets" >&2
   fi
 }
 
@@ -69,4 +70,4 @@ PY
   ln -sf "libonnxruntime.so.$ORT_VERSION" "$dest/libonnxruntime.so"
   echo "ONNX Runtime $ORT_VERSION installed in $dest"
 fi
-quantize_depth
+pick_depth

@@ -121,3 +121,58 @@ fn a_missing_model_names_its_path() {
         .expect("refused");
     assert!(err.to_string().contains("nope.onnx") && err.to_string().contains("not found"), "{err}");
 }
+
+/// The median relative error of `net`'s depth over the middle of each moderate labelled
+/// object of the shared KITTI frames against its label's distance.
+fn labelled_median_error(net: &mut dyn darf_core::depth::DepthEstimator) -> f32 {
+    let mut errors = Vec::new();
+    for stem in common::kitti_stems() {
+        let frame = darf_core::input::read_image(&data(&format!("kitti/image_2/{stem}.png"))).unwrap();
+        let depth = net.estimate(&frame).unwrap();
+        for label in common::read_labels(&stem).iter().filter(|l| l.is_moderate()) {
+            let b = &label.bbox;
+            let (w, h) = (b.width(), b.height());
+            let mut patch: Vec<f32> = Vec::new();
+            for y in (b.y1 + 0.25 * h) as u32..=((b.y2 - 0.25 * h) as u32).min(depth.height - 1) {
+                for x in (b.x1 + 0.25 * w) as u32..=((b.x2 - 0.25 * w) as u32).min(depth.width - 1) {
+                    patch.push(depth.at(x, y));
+                }
+            }
+            patch.sort_by(f32::total_cmp);
+            let z = label.z();
+            errors.push((patch[patch.len() / 2] - z).abs() / z);
+        }
+    }
+    errors.sort_by(f32::total_cmp);
+    errors[errors.len() / 2]
+}
+
+#[test]
+fn setups_depth_net_is_the_default_its_fastest_and_ranges_as_the_fp32_net_does() {
+    let chosen = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join(".darf/models/rtmonodepth.onnx");
+    assert!(chosen.is_file(), "{}: made by scripts/setup.sh", chosen.display());
+    assert_eq!(common::config().depth_model_path(), chosen);
+
+    // What setup measured: the chosen variant is the fastest of those it kept, and it kept
+    // exactly those within its tolerance of the fp32 net's error.
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(chosen.with_extension("json")).unwrap()).unwrap();
+    let variants = report["variants"].as_array().unwrap();
+    let error = |v: &serde_json::Value| v["median_abs_rel"].as_f64().unwrap();
+    let fp32 = variants.iter().find(|v| v["name"] == "fp32").unwrap();
+    let tolerance = report["tolerance"].as_f64().unwrap();
+    let kept: Vec<&serde_json::Value> = variants.iter().filter(|v| v["kept"] == true).collect();
+    for v in variants {
+        assert_eq!(v["kept"] == true, error(v) <= error(fp32) + tolerance, "{v}");
+    }
+    let fastest = kept.iter().min_by(|a, b| a["ms"].as_f64().unwrap().total_cmp(&b["ms"].as_f64().unwrap())).unwrap();
+    assert_eq!(fastest["name"], report["chosen"]);
+
+    // Through darf's own preprocessing, the chosen file ranges the labelled frames within 1.5
+    // points of the fp32 net.
+    let runtime = RuntimeConfig::default();
+    let mut net = DepthPreset::Rtmonodepth.load(&chosen, &runtime).unwrap();
+    let mut reference = DepthPreset::Rtmonodepth.load(&models().join("rtmonodepth_s_dyn.onnx"), &runtime).unwrap();
+    let (got, fp32) = (labelled_median_error(net.as_mut()), labelled_median_error(reference.as_mut()));
+    assert!(got <= fp32 + 0.015, "{} ({}): {got} against fp32's {fp32}", chosen.display(), report["chosen"]);
+}

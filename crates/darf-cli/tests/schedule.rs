@@ -67,13 +67,15 @@ fn adaptive_schedule_skips_work_and_keeps_every_frame() {
     }
     assert!(carried >= 200, "tracked objects with distances on frames without depth: {carried}");
     // A car or person first seen between depth frames is ranged by its size at once: every
-    // tracked one whose box the frame does not cut has a distance.
+    // tracked one detected on the frame, whose box the frame does not cut, has a distance (a
+    // predicted box's track forgets a distance left unmeasured for `max_age_s`).
     for f in &frames {
         let (w, h) = (f["width"].as_f64().unwrap(), f["height"].as_f64().unwrap());
         for d in f["detections"].as_array().unwrap() {
             let b: Vec<f64> = d["bbox"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
             let whole = b[0] > 1.0 && b[1] > 1.0 && b[2] < w - 1.0 && b[3] < h - 1.0;
-            if d["track_id"].is_u64() && whole && (d["class"] == "car" || d["class"] == "person") {
+            let seen = d["predicted"] == false;
+            if d["track_id"].is_u64() && seen && whole && (d["class"] == "car" || d["class"] == "person") {
                 assert!(d["distance_m"].is_f64(), "frame {}: a tracked {} without a distance: {d}", f["frame"], d["class"]);
             }
         }

@@ -155,11 +155,11 @@ impl Config {
     }
 
     /// The depth model's path: as given if it exists, else under `models_dir`. Without a model
-    /// given, RT-MonoDepth-S on a CPU whose int8 kernels saturate is the copy with 7-bit
-    /// weights where setup made one ([`crate::runtime::DEPTH_REDUCED_RANGE_FILE`]).
+    /// given, RT-MonoDepth-S is the variant setup picked for this CPU where it did
+    /// ([`crate::runtime::DEPTH_SETUP_FILE`]), else the preset's file.
     pub fn depth_model_path(&self) -> PathBuf {
-        if self.depth.model.is_none() && self.depth.preset == DepthPreset::Rtmonodepth && crate::runtime::int8_saturates() {
-            let local = Path::new(crate::runtime::LOCAL_MODELS_DIR).join(crate::runtime::DEPTH_REDUCED_RANGE_FILE);
+        if self.depth.model.is_none() && self.depth.preset == DepthPreset::Rtmonodepth {
+            let local = Path::new(crate::runtime::LOCAL_MODELS_DIR).join(crate::runtime::DEPTH_SETUP_FILE);
             if let Some(path) = crate::runtime::find_local(&local) {
                 return path;
             }

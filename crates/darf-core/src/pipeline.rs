@@ -361,10 +361,10 @@ impl Pipeline {
     pub fn new(config: &Config) -> Result<Self> {
         config.validate()?;
         let depth_path = config.depth_model_path();
-        let saturating_int8 = |name: &str| name.contains("int8") && name != crate::runtime::DEPTH_REDUCED_RANGE_FILE;
+        let saturating_int8 = |name: &str| name.contains("int8");
         if crate::runtime::int8_saturates() && depth_path.file_name().is_some_and(|n| saturating_int8(&n.to_string_lossy())) {
             tracing::warn!(
-                "{}: this CPU has no VNNI, so ONNX Runtime's int8 kernels may saturate and the depth net's metres drift; the default here is the copy with 7-bit weights that setup makes, else the fp32 net",
+                "{}: this CPU has no VNNI, so ONNX Runtime's int8 kernels may saturate and the depth net's metres drift; the default here is the variant setup picked (checked for this), else the fp32 net",
                 depth_path.display()
             );
         }

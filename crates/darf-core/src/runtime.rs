@@ -129,9 +129,11 @@ pub fn find_library() -> Option<PathBuf> {
 /// project root.
 pub const LOCAL_MODELS_DIR: &str = ".darf/models";
 
-/// The RT-MonoDepth-S copy with 7-bit weights that setup makes on CPUs without VNNI
-/// (`scripts/quantize_depth.py`), which cannot saturate there.
-pub const DEPTH_REDUCED_RANGE_FILE: &str = "rtmonodepth_s_dyn_int8_rr.onnx";
+/// The RT-MonoDepth-S variant setup picked for this CPU (`scripts/depth_variants.py`): the
+/// fastest here of the shared nets, their copies with the last decoder stage at half
+/// resolution and copies with 7-bit int8 weights, among those that range the labelled KITTI
+/// frames within a point of the fp32 net. Its measurements are in `rtmonodepth.json` beside it.
+pub const DEPTH_SETUP_FILE: &str = "rtmonodepth.onnx";
 
 /// `relative` (a path under the project root, such as `.darf/…`) in the working directory or
 /// any parent of it or of the running executable.
@@ -277,7 +279,7 @@ mod tests {
         let deep = root.join("crates/x/src");
         std::fs::create_dir_all(&deep).unwrap();
         std::fs::create_dir_all(root.join(LOCAL_MODELS_DIR)).unwrap();
-        let relative = Path::new(LOCAL_MODELS_DIR).join(DEPTH_REDUCED_RANGE_FILE);
+        let relative = Path::new(LOCAL_MODELS_DIR).join(DEPTH_SETUP_FILE);
         assert_eq!(find_under(&[deep.clone()], &relative), None);
         std::fs::write(root.join(&relative), b"model").unwrap();
         assert_eq!(find_under(&[deep], &relative), Some(root.join(&relative)));

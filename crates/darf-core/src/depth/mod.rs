@@ -163,8 +163,8 @@ impl DepthPreset {
 
     /// The file this preset's model is looked for under in the models directory. RT-MonoDepth-S
     /// is its int8 copy where this CPU runs int8 without saturating, else its fp32 one (see
-    /// [`crate::runtime::int8_saturates`]; [`crate::Config::depth_model_path`] takes setup's
-    /// 7-bit-weight copy before the fp32 one there).
+    /// [`crate::runtime::int8_saturates`]). [`crate::Config::depth_model_path`] takes the
+    /// variant setup picked for this CPU before either.
     pub fn default_file(&self) -> &'static str {
         match self {
             DepthPreset::MidasSmall => "midas_v21_small_256.onnx",

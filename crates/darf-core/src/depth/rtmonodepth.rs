@@ -17,8 +17,8 @@ const MAX_DISP: f32 = 10.0;
 /// Scale from the network's stereo baseline units to metres.
 const STEREO_SCALE: f32 = 5.4;
 
-/// RT-MonoDepth-S (`rtmonodepth_s_640x192.onnx`, or `rtmonodepth_s_dyn_int8.onnx`, its int8
-/// export with free input dims and the default: as accurate on KITTI and 1.3× faster).
+/// RT-MonoDepth-S (`rtmonodepth_s_640x192.onnx`, its exports with free input dims, or the
+/// variant of them setup picked for this CPU, [`crate::runtime::DEPTH_SETUP_FILE`]).
 pub struct RtMonoDepth {
     session: Session,
     io: DepthIo,
@@ -53,7 +53,7 @@ impl DepthEstimator for RtMonoDepth {
     fn estimate(&mut self, frame: &RgbImage) -> Result<DepthMap> {
         let (w, h) = self.io.input_size;
         let lb = Letterbox::stretch(frame.width(), frame.height(), w, h);
-                to_chw(frame, &lb, &Normalization::UNIT, 0, &mut self.buffer);
+        to_chw(frame, &lb, &Normalization::UNIT, 0, &mut self.buffer);
         let (plane, out_w) = run_depth(&mut self.session, &self.io, "rtmonodepth", &self.buffer)?;
         let out_h = plane.len() / out_w;
         // Interpolate disparity, not depth: it is what the network predicts smoothly.
