@@ -149,7 +149,9 @@ fn labelled_median_error(net: &mut dyn darf_core::depth::DepthEstimator) -> f32 
 
 #[test]
 fn setups_depth_net_is_the_default_its_fastest_and_ranges_as_the_fp32_net_does() {
-    let chosen = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join(".darf/models/rtmonodepth.onnx");
+    let chosen = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join(darf_core::runtime::LOCAL_MODELS_DIR)
+        .join(darf_core::runtime::DEPTH_SETUP_FILE);
     assert!(chosen.is_file(), "{}: made by scripts/setup.sh", chosen.display());
     assert_eq!(common::config().depth_model_path(), chosen);
 

@@ -361,8 +361,7 @@ impl Pipeline {
     pub fn new(config: &Config) -> Result<Self> {
         config.validate()?;
         let depth_path = config.depth_model_path();
-        let saturating_int8 = |name: &str| name.contains("int8");
-        if crate::runtime::int8_saturates() && depth_path.file_name().is_some_and(|n| saturating_int8(&n.to_string_lossy())) {
+        if crate::runtime::int8_saturates() && depth_path.file_name().is_some_and(|n| n.to_string_lossy().contains("int8")) {
             tracing::warn!(
                 "{}: this CPU has no VNNI, so ONNX Runtime's int8 kernels may saturate and the depth net's metres drift; the default here is the variant setup picked (checked for this), else the fp32 net",
                 depth_path.display()
