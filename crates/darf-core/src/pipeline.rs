@@ -321,9 +321,10 @@ impl DetectStage {
         let objects: Vec<(&str, crate::geometry::BBox)> = sightings.objects.iter().map(|(c, b)| (c.as_str(), *b)).collect();
         let ranging = self.ranger.range_frame(depth, &objects);
         for track in &sightings.tracks {
-            let Some(range) = objects.iter().position(|(_, b)| *b == track.bbox).map(|i| &ranging.ranges[i]) else { continue };
+            let Some(i) = objects.iter().position(|(_, b)| *b == track.bbox) else { continue };
+            let range = &ranging.ranges[i];
             if let Some(z) = range.distance_m {
-                let cut = crate::track::Cut::of(&track.bbox, depth.width, depth.height);
+                let cut = crate::track::Cut::among(objects[i].0, &track.bbox, &objects, depth.width, depth.height);
                 schedule.add_sighting_distance(track, z, range.centre_offset_m, cut);
             }
         }

@@ -356,11 +356,13 @@ impl Ranger {
                 values.iter_mut().for_each(|v| *v = scale.apply(*v));
                 let relative = blend(values);
                 let usable = |r: Option<(f32, f32)>| r.filter(|(d, _)| d.is_finite() && *d > 0.0);
-                let own = usable(self.distance(method, depth, relative, class, &bbox, fit.as_ref()));
+                let in_front: Vec<BBox> =
+                    objects.iter().filter(|(c, o)| !rides(class, c) && stands_in_front(o, &bbox)).map(|o| o.1).collect();
+                let own = usable(self.distance(method, depth, relative, class, &bbox, fit.as_ref(), &in_front));
                 let sigma = |m: RangingMethod, d: f32| error_rel(m, f64::from(d)).map(|s| s * f64::from(d));
                 // `fused` also weighs the box's size where the class has a height prior: the
                 // depth map errs less near, the size far.
-                let size = if method == RangingMethod::Fused && self.fuse_size { usable(self.distance(RangingMethod::Size, depth, None, class, &bbox, None)) } else { None };
+                let size = if method == RangingMethod::Fused && self.fuse_size { usable(self.distance(RangingMethod::Size, depth, None, class, &bbox, None, &[])) } else { None };
                 let (distance_m, centre_offset_m, sigma_m) = match (own, size) {
                     (Some((d, o)), Some((ds, _))) => match (sigma(method, d), sigma(RangingMethod::Size, ds)) {
                         // Readings that disagree beyond their errors are not of one object
@@ -408,6 +410,7 @@ impl Ranger {
         class: &str,
         bbox: &BBox,
         fit: Option<&RoadFit>,
+        in_front: &[BBox],
     ) -> Option<(f32, f32)> {
         let surface = match method {
             RangingMethod::Thesis | RangingMethod::Auto => {
@@ -417,10 +420,10 @@ impl Ranger {
                 let c = self.calibration.as_ref()?;
                 return relative.map(|x| (c.model.eval(&c.coefficients, x as f64) as f32, 0.0));
             }
-            RangingMethod::DepthMetric => object_statistic(depth, bbox, self.statistic, Some)?,
+            RangingMethod::DepthMetric => object_statistic(depth, bbox, in_front, self.statistic, Some)?,
             RangingMethod::Fused => {
                 let fit = fit?;
-                object_statistic(depth, bbox, self.statistic, |v| fit.metres(depth.kind, v))?
+                object_statistic(depth, bbox, in_front, self.statistic, |v| fit.metres(depth.kind, v))?
             }
             RangingMethod::Size => {
                 let prior = self.class_heights.get(class)?;
@@ -451,7 +454,7 @@ impl Ranger {
     pub fn range(&self, depth: &DepthMap, nearness: &[f32], bbox: &BBox) -> Range {
         let relative = relative_depth(nearness, depth.width, depth.height, bbox);
         let method = if self.method == RangingMethod::Fused { self.fallback() } else { self.method };
-        let (distance_m, centre_offset_m) = self.distance(method, depth, relative, "", bbox, None).map_or((None, 0.0), |(d, o)| (Some(d), o));
+        let (distance_m, centre_offset_m) = self.distance(method, depth, relative, "", bbox, None, &[]).map_or((None, 0.0), |(d, o)| (Some(d), o));
         let distance_m = distance_m.filter(|d| d.is_finite() && *d > 0.0);
         let sigma_m = distance_m.and_then(|d| error_rel(method, f64::from(d)).map(|s| (s * f64::from(d)) as f32));
         Range { relative_depth: relative.unwrap_or(f32::NAN), distance_m, centre_offset_m, sigma_m }
@@ -507,31 +510,106 @@ pub fn relative_depth(nearness: &[f32], width: u32, height: u32, bbox: &BBox) ->
 /// Metres of an object from a metric depth map: the median over the box's central columns
 /// and lower-middle rows, where the object itself is and background and road are least.
 pub fn object_depth_m(depth: &DepthMap, bbox: &BBox) -> Option<f32> {
-    object_statistic(depth, bbox, ObjectStatistic::ObjectPixels, Some)
+    object_statistic(depth, bbox, &[], ObjectStatistic::ObjectPixels, Some)
 }
 
+/// A box's bottom this far below another's, as a fraction of the other's height, stands it
+/// in front: cars and people are about as tall as a car's camera is high, so a box's height is
+/// about its bottom's drop below the horizon, and 10 % of it puts the two about 10 % apart in
+/// distance, beyond the boxes' edge jitter.
+const IN_FRONT_DROP: f32 = 0.1;
+
+/// Whether `other`'s object stands in front of `bbox`'s and hides part of it: their boxes
+/// overlap and `other` meets the road lower in the picture.
+pub fn stands_in_front(other: &BBox, bbox: &BBox) -> bool {
+    other.intersection(bbox) > 0.0 && other.y2 > bbox.y2 + IN_FRONT_DROP * bbox.height()
+}
+
+/// Whether a `class` object over an `other` one is its rider: a detector boxes a cyclist as a
+/// person above a bicycle, whose wheels meet the road below the person's feet.
+fn rides(class: &str, other: &str) -> bool {
+    class == "person" && matches!(other, "bicycle" | "motorcycle")
+}
+
+/// The share of `bbox` (a `class` object among a frame's `objects`) that no object standing
+/// in front of it covers, sampled on a 16 × 16 grid over the box.
+pub fn share_in_view(class: &str, bbox: &BBox, objects: &[(&str, BBox)]) -> f32 {
+    let in_front: Vec<&BBox> = objects.iter().filter(|(c, o)| !rides(class, c) && stands_in_front(o, bbox)).map(|o| &o.1).collect();
+    if in_front.is_empty() {
+        return 1.0;
+    }
+    const N: usize = 16;
+    let (w, h) = (bbox.width(), bbox.height());
+    let seen = (0..N * N)
+        .filter(|i| {
+            let (x, y) = (bbox.x1 + w * ((i % N) as f32 + 0.5) / N as f32, bbox.y1 + h * ((i / N) as f32 + 0.5) / N as f32);
+            !in_front.iter().any(|o| x >= o.x1 && x < o.x2 && y >= o.y1 && y < o.y2)
+        })
+        .count();
+    seen as f32 / (N * N) as f32
+}
+
+/// Least share of a box's (or its core's) pixels that must be in view for the depth map to
+/// read the object there rather than its occluder's edge.
+const MIN_VISIBLE: f32 = 0.25;
+
 /// An object's depth in metres by `statistic`, with `to_metres` mapping each depth map value.
+/// For the object's own pixels, those inside `in_front` (the boxes of objects in front of it,
+/// [`stands_in_front`]) are the occluders', not the object's, and are left out where enough
+/// of the box stays in view ([`MIN_VISIBLE`]).
 pub fn object_statistic(
     depth: &DepthMap,
     bbox: &BBox,
+    in_front: &[BBox],
     statistic: ObjectStatistic,
     to_metres: impl Fn(f32) -> Option<f32>,
 ) -> Option<f32> {
-    let metres = |b: &BBox| -> Vec<f32> {
-        box_values(&depth.data, depth.width, depth.height, b).into_iter().filter_map(&to_metres).filter(|v| v.is_finite()).collect()
+    let metres = |b: &BBox, hidden: &[BBox]| -> Option<Vec<f32>> {
+        let (values, visible) = visible_values(&depth.data, depth.width, depth.height, b, hidden);
+        (visible >= MIN_VISIBLE)
+            .then(|| values.into_iter().filter_map(&to_metres).filter(|v| v.is_finite()).collect::<Vec<f32>>())
+            .filter(|v| !v.is_empty())
     };
     match statistic {
         ObjectStatistic::ObjectPixels => {
             let (w, h) = (bbox.width(), bbox.height());
             let core = BBox::new(bbox.x1 + 0.25 * w, bbox.y1 + 0.4 * h, bbox.x2 - 0.25 * w, bbox.y2 - 0.1 * h);
-            let mut values = metres(&core);
-            if values.is_empty() {
-                values = metres(bbox);
-            }
-            (!values.is_empty()).then(|| median_in_place(&mut values))
+            // Hidden but for a sliver, the box reads as a whole: the object is no nearer than
+            // that, and a tracker takes such a reading as provisional (`track::Cut::hidden`).
+            let mut values = metres(&core, in_front)
+                .or_else(|| metres(bbox, in_front))
+                .or_else(|| metres(&core, &[]))
+                .or_else(|| metres(bbox, &[]))?;
+            Some(median_in_place(&mut values))
         }
-        ObjectStatistic::BoxBlend => blend(metres(bbox)),
+        // SPEC §2.4's blend is of the whole box, background and occluders included.
+        ObjectStatistic::BoxBlend => blend(metres(bbox, &[])?),
     }
+}
+
+/// The finite values of `plane` in `bbox` outside every box of `hidden`, and the share of
+/// the box's pixels those boxes leave in view.
+fn visible_values(plane: &[f32], width: u32, height: u32, bbox: &BBox, hidden: &[BBox]) -> (Vec<f32>, f32) {
+    if hidden.is_empty() {
+        return (box_values(plane, width, height, bbox), 1.0);
+    }
+    let (x0, y0, x1, y1) = bbox.pixel_range(width, height);
+    let hidden: Vec<(u32, u32, u32, u32)> = hidden.iter().map(|b| b.pixel_range(width, height)).collect();
+    let (mut values, mut seen) = (Vec::new(), 0usize);
+    for y in y0..y1 {
+        let row = &plane[(y * width) as usize..((y + 1) * width) as usize];
+        for x in x0..x1 {
+            if hidden.iter().any(|&(hx0, hy0, hx1, hy1)| (hx0..hx1).contains(&x) && (hy0..hy1).contains(&y)) {
+                continue;
+            }
+            seen += 1;
+            if row[x as usize].is_finite() {
+                values.push(row[x as usize]);
+            }
+        }
+    }
+    let all = ((x1 - x0) * (y1 - y0)) as usize;
+    (values, if all > 0 { seen as f32 / all as f32 } else { 0.0 })
 }
 
 /// SPEC §2.4's blend of a set of values.
@@ -581,6 +659,54 @@ mod tests {
         let plane = vec![0.0, 1.0, 2.0, 3.0];
         let r = relative_depth(&plane, 2, 2, &BBox::new(0.0, 0.0, 2.0, 2.0)).unwrap();
         assert!((r - (0.75 + 0.4 + 0.0 + 0.45)).abs() < 1e-6);
+    }
+
+    #[test]
+    fn a_box_reads_its_own_pixels_not_those_of_an_object_in_front() {
+        // A van at 25 m (x 40–80, bottom row 50) with a car at 10 m in front of its right part
+        // (x 55–100, bottom row 80): the van's core columns lie mostly behind the car.
+        let (w, h) = (120u32, 90u32);
+        let (van, car) = (BBox::new(40.0, 20.0, 80.0, 50.0), BBox::new(55.0, 30.0, 100.0, 80.0));
+        let mut data = vec![60.0; (w * h) as usize];
+        for y in 0..h {
+            for x in 0..w {
+                let (xf, yf) = (x as f32 + 0.5, y as f32 + 0.5);
+                let inside = |b: &BBox| xf >= b.x1 && xf < b.x2 && yf >= b.y1 && yf < b.y2;
+                if inside(&car) {
+                    data[(y * w + x) as usize] = 10.0;
+                } else if inside(&van) {
+                    data[(y * w + x) as usize] = 25.0;
+                }
+            }
+        }
+        let depth = DepthMap { width: w, height: h, data, kind: DepthKind::Metric };
+        assert!(stands_in_front(&car, &van) && !stands_in_front(&van, &car));
+        // Without the car's box, its pixels rule the van's core.
+        assert_eq!(object_statistic(&depth, &van, &[], ObjectStatistic::ObjectPixels, Some), Some(10.0));
+        assert_eq!(object_statistic(&depth, &van, &[car], ObjectStatistic::ObjectPixels, Some), Some(25.0));
+        // A van hidden but for a sliver reads as a whole box: no nearer than its occluder.
+        let hiding = BBox::new(42.0, 10.0, 100.0, 80.0);
+        assert_eq!(object_statistic(&depth, &van, &[hiding], ObjectStatistic::ObjectPixels, Some), Some(10.0));
+        // A box beside the van at its own distance (bottoms level) hides nothing.
+        assert!(!stands_in_front(&BBox::new(70.0, 22.0, 110.0, 51.0), &van));
+        let ranger = Ranger::new(&RangingConfig { method: RangingMethod::DepthMetric, to_centre: false, ..RangingConfig::default() }, None, DepthKind::Metric).unwrap();
+        let ranged = ranger.range_frame(&depth, &[("truck", van), ("car", car)]);
+        assert_eq!(ranged.ranges[0].distance_m, Some(25.0));
+        assert_eq!(ranged.ranges[1].distance_m, Some(10.0));
+    }
+
+    #[test]
+    fn a_van_behind_a_car_is_mostly_hidden_but_a_rider_is_not_hidden_by_the_bicycle() {
+        // KITTI 0000 frame 87: a van at 22.7 m behind one at 10.6 m cut by the frame's edge.
+        let (far, near) = (BBox::new(1052.0, 166.0, 1156.0, 236.0), BBox::new(1071.0, 127.0, 1241.0, 323.0));
+        let objects = [("truck", far), ("truck", near)];
+        let share = share_in_view("truck", &far, &objects);
+        assert!((share - 19.0 / 104.0).abs() < 0.05, "{share}");
+        assert_eq!(share_in_view("truck", &near, &objects), 1.0);
+        let (rider, bicycle) = (BBox::new(970.0, 164.0, 1059.0, 300.0), BBox::new(960.0, 230.0, 1065.0, 327.0));
+        assert!(stands_in_front(&bicycle, &rider));
+        assert_eq!(share_in_view("person", &rider, &[("person", rider), ("bicycle", bicycle)]), 1.0);
+        assert!(share_in_view("car", &rider, &[("car", rider), ("bicycle", bicycle)]) < 0.7);
     }
 
     #[test]

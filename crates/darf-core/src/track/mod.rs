@@ -17,7 +17,8 @@
 //! A distance read on a box that the frame's edge cuts is provisional, as a class-size prior
 //! is ([`TrackerConfig::cut_sigma_rel`]): the depth map sees only the object's near side there,
 //! and such a first reading of a car coming into view must not hold its track once the box is
-//! whole.
+//! whole. So is one read on a box that objects in front of it mostly hide ([`Cut::hidden`]):
+//! the depth map sees a sliver of it beside its occluder's edge.
 //!
 //! Between depth frames a track's distance is carried by its object's scale change: the
 //! picture in its box, aligned against the frame of its last measured distance (`align.rs`,
@@ -141,7 +142,8 @@ pub struct TrackerConfig {
     /// picture's edge, where the net reads worst). On KITTI 0000, forward and played backward,
     /// such readings erred by 20 % (median of 151) against 5.2 % inside the frame, so they are
     /// provisional, as a size prior is: they range a track until its box is whole, they give no
-    /// size constant, and the first whole box's distance restarts the filter.
+    /// size constant, and the first whole box's distance restarts the filter. A box that
+    /// objects in front mostly hide ([`Cut::hidden`]) is taken alike.
     pub cut_sigma_rel: f32,
     /// Carry distances between depth frames by the scale of the object's picture, aligned
     /// against the frame of its last measured distance ([`align`]), rather than by its box's
@@ -308,12 +310,26 @@ pub struct Cut {
     /// The bottom edge: its ground contact is out of view.
     #[serde(default)]
     pub bottom: bool,
+    /// Objects in front hide most of the box ([`HIDDEN_SHARE`]): what the depth map reads
+    /// there is a sliver of the object or its occluder's edge.
+    #[serde(default)]
+    pub hidden: bool,
 }
 
+/// A box with less than this share in view ([`ranging::share_in_view`](crate::ranging::share_in_view))
+/// is [`Cut::hidden`]: KITTI calls such objects largely occluded.
+pub const HIDDEN_SHARE: f32 = 0.5;
+
 impl Cut {
-    /// Any edge: the box is not the whole object.
+    /// Any edge, or objects in front: the box is not the whole object.
     pub fn any(&self) -> bool {
-        self.vertical || self.horizontal
+        self.vertical || self.horizontal || self.hidden
+    }
+
+    /// [`Cut::of`], hidden where the frame's other `objects` in front of `b` (a `class`
+    /// object) leave less than [`HIDDEN_SHARE`] of it in view.
+    pub fn among(class: &str, b: &BBox, objects: &[(&str, BBox)], width: u32, height: u32) -> Self {
+        Cut { hidden: crate::ranging::share_in_view(class, b, objects) < HIDDEN_SHARE, ..Cut::of(b, width, height) }
     }
 
     /// The edges of a `width × height` frame that `b` reaches (within 2 pixels).
@@ -323,6 +339,7 @@ impl Cut {
             vertical: b.y1 <= EDGE_PX || b.y2 >= height as f32 - EDGE_PX,
             horizontal: b.x1 <= EDGE_PX || b.x2 >= width as f32 - EDGE_PX,
             bottom: b.y2 >= height as f32 - EDGE_PX,
+            hidden: false,
         }
     }
 }
@@ -1093,6 +1110,7 @@ impl Tracker {
         let horizon = |b: &BBox| {
             camera.map(|c| Horizon { y: c.horizon_y(f64::from(b.centre().0)) as f32, sigma_px: (c.fy * pitch_sigma.tan()) as f32 })
         };
+        let objects: Vec<(&str, BBox)> = result.detections.iter().map(|d| (d.class.as_str(), d.bbox)).collect();
         let inputs: Vec<TrackInput> = result
             .detections
             .iter()
@@ -1102,7 +1120,7 @@ impl Tracker {
                 class_id: d.class_id,
                 distance_m: d.distance_raw_m,
                 centre_offset_m: d.centre_offset_m,
-                cut: Cut::of(&d.bbox, result.width, result.height),
+                cut: Cut::among(&d.class, &d.bbox, &objects, result.width, result.height),
                 horizon: horizon(&d.bbox),
                 prior: size.and_then(|size| size.prior(d.class_id, &d.class, &d.bbox, (result.width, result.height))),
             })
@@ -1316,7 +1334,7 @@ mod tests {
             let mut det = ahead(z, k % 8 == 0);
             if k >= 32 {
                 det.bbox.y2 -= 0.3 * det.bbox.height();
-                det.cut = Cut { vertical: true, horizontal: false, bottom: true };
+                det.cut = Cut { vertical: true, horizontal: false, bottom: true, hidden: false };
             }
             let info = tracker.update(t, &[det])[0];
             if k >= 2 && k % 8 != 0 {
@@ -1375,7 +1393,7 @@ mod tests {
             let mut det = ahead(z, ranged);
             if k < 12 {
                 det.distance_m = ranged.then_some(0.55 * z);
-                det.cut = Cut { vertical: false, horizontal: true, bottom: false };
+                det.cut = Cut { vertical: false, horizontal: true, bottom: false, hidden: false };
             }
             let info = tracker.update(t, &[det])[0];
             if k >= 16 {
@@ -1406,7 +1424,7 @@ mod tests {
                 class_id: 7,
                 distance_m: (k % 8 == 0).then_some(z),
                 centre_offset_m: 0.0,
-                cut: if whole { Cut::default() } else { Cut { vertical: true, horizontal: true, bottom: false } },
+                cut: if whole { Cut::default() } else { Cut { vertical: true, horizontal: true, bottom: false, hidden: false } },
                 horizon: Some(horizon),
                 prior: None,
             };
@@ -1418,7 +1436,7 @@ mod tests {
         }
         // Without a horizon nothing carries it.
         let mut tracker = Tracker::new(TrackerConfig::default());
-        let cut = Cut { vertical: true, horizontal: true, bottom: false };
+        let cut = Cut { vertical: true, horizontal: true, bottom: false, hidden: false };
         for k in 0..4 {
             let det = TrackInput { horizon: None, cut, ..ahead(10.0, k == 0) };
             let info = tracker.update(k as f64 / FPS, &[det])[0];
