@@ -356,8 +356,7 @@ impl Ranger {
                 values.iter_mut().for_each(|v| *v = scale.apply(*v));
                 let relative = blend(values);
                 let usable = |r: Option<(f32, f32)>| r.filter(|(d, _)| d.is_finite() && *d > 0.0);
-                let in_front: Vec<BBox> =
-                    objects.iter().filter(|(c, o)| !rides(class, c) && stands_in_front(o, &bbox)).map(|o| o.1).collect();
+                let in_front: Vec<BBox> = in_front_of(class, &bbox, objects).copied().collect();
                 let own = usable(self.distance(method, depth, relative, class, &bbox, fit.as_ref(), &in_front));
                 let sigma = |m: RangingMethod, d: f32| error_rel(m, f64::from(d)).map(|s| s * f64::from(d));
                 // `fused` also weighs the box's size where the class has a height prior: the
@@ -531,10 +530,16 @@ fn rides(class: &str, other: &str) -> bool {
     class == "person" && matches!(other, "bicycle" | "motorcycle")
 }
 
+/// The boxes of a frame's `objects` that stand in front of `bbox`, a `class` object's (a
+/// rider's bicycle aside).
+fn in_front_of<'a>(class: &'a str, bbox: &'a BBox, objects: &'a [(&'a str, BBox)]) -> impl Iterator<Item = &'a BBox> + 'a {
+    objects.iter().filter(move |(c, o)| !rides(class, c) && stands_in_front(o, bbox)).map(|o| &o.1)
+}
+
 /// The share of `bbox` (a `class` object among a frame's `objects`) that no object standing
 /// in front of it covers, sampled on a 16 × 16 grid over the box.
 pub fn share_in_view(class: &str, bbox: &BBox, objects: &[(&str, BBox)]) -> f32 {
-    let in_front: Vec<&BBox> = objects.iter().filter(|(c, o)| !rides(class, c) && stands_in_front(o, bbox)).map(|o| &o.1).collect();
+    let in_front: Vec<&BBox> = in_front_of(class, bbox, objects).collect();
     if in_front.is_empty() {
         return 1.0;
     }
