@@ -438,6 +438,17 @@ impl TrackingCostReport {
                 mps(p.closing_speed_mae_mps[0]),
                 mps(p.closing_speed_mae_mps[1]),
             ));
+            // The objects that hold most of the gap, where this run does worse.
+            for o in p.by_object.iter().filter(|o| o.excess > 0.0).take(3) {
+                out.push_str(&format!(
+                    "  labelled track {}: {} against {} on {} frames (excess {:.2})\n",
+                    o.track_id,
+                    pct(o.distance_abs_rel_median_smoothed[0]),
+                    pct(o.distance_abs_rel_median_smoothed[1]),
+                    o.n_distance_samples,
+                    o.excess,
+                ));
+            }
         }
         out
     }

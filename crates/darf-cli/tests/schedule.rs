@@ -234,6 +234,11 @@ fn eval_and_bench_report_the_cost_ratio() {
     for side in paired["distance_abs_rel_median_smoothed"].as_array().unwrap() {
         assert!(side.as_f64().is_some_and(|e| (0.0..0.5).contains(&e)), "{paired}");
     }
+    // By labelled object: the same frames, the object this run loses most on first.
+    let objects = paired["by_object"].as_array().unwrap();
+    let of = |o: &Value, key: &str| o[key].as_f64().unwrap_or_else(|| panic!("{key} is not a number in {o}"));
+    assert_eq!(objects.iter().map(|o| of(o, "n_distance_samples")).sum::<f64>(), n as f64, "{paired}");
+    assert!(objects.len() >= 2 && objects.windows(2).all(|w| of(&w[0], "excess") >= of(&w[1], "excess")), "{paired}");
 
     let video = shared().join("data/video/test_video.mp4");
     let out = darf_sub(&["bench"], &[video.to_str().unwrap(), "--runs", "1", "--max-frames", "20", "--json"]);

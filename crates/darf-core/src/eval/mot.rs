@@ -196,6 +196,23 @@ pub struct PairedScores {
     pub n_speed_samples: usize,
     /// Medians of `|v − v_gt|`, m/s.
     pub closing_speed_mae_mps: [Option<f64>; 2],
+    /// The same smoothed distances by labelled object, the one whose distances this run gets
+    /// most worse than the other first: which object a schedule loses its distances on.
+    #[serde(default)]
+    pub by_object: Vec<PairedObject>,
+}
+
+/// One labelled object's smoothed distance errors in two runs, on the frames both matched it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PairedObject {
+    /// The label's track id.
+    pub track_id: i64,
+    pub n_distance_samples: usize,
+    /// `[this run, the other]`: medians of `|d − Z| / Z` of the smoothed distance.
+    pub distance_abs_rel_median_smoothed: [Option<f64>; 2],
+    /// `Σ (|d − Z| / Z)_this − (|d − Z| / Z)_other` over those frames: the object's share of
+    /// the gap between the two runs, in frames' worth of error (0.5 is one frame 50 % worse).
+    pub excess: f64,
 }
 
 /// `a`'s and `b`'s scores on the objects both have a score for.
@@ -205,12 +222,29 @@ pub fn paired(a: &TrackingReport, b: &TrackingReport) -> PairedScores {
     let both_d: Vec<((f64, f64), (f64, f64))> =
         a.samples.distance_rel.iter().filter_map(|(k, da)| Some((*da, *distances.get(k)?))).collect();
     let both_v: Vec<(f64, f64)> = a.samples.speed_err.iter().filter_map(|(k, va)| Some((*va, *speeds.get(k)?))).collect();
+    let mut objects: BTreeMap<i64, Vec<(f64, f64)>> = BTreeMap::new();
+    for (key, da) in &a.samples.distance_rel {
+        if let Some(db) = distances.get(key) {
+            objects.entry(key.1).or_default().push((da.1, db.1));
+        }
+    }
+    let mut by_object: Vec<PairedObject> = objects
+        .into_iter()
+        .map(|(track_id, d)| PairedObject {
+            track_id,
+            n_distance_samples: d.len(),
+            distance_abs_rel_median_smoothed: [median(d.iter().map(|d| d.0).collect()), median(d.iter().map(|d| d.1).collect())],
+            excess: d.iter().map(|d| d.0 - d.1).sum(),
+        })
+        .collect();
+    by_object.sort_by(|a, b| b.excess.total_cmp(&a.excess));
     PairedScores {
         n_distance_samples: both_d.len(),
         distance_abs_rel_median_raw: [median(both_d.iter().map(|d| d.0 .0).collect()), median(both_d.iter().map(|d| d.1 .0).collect())],
         distance_abs_rel_median_smoothed: [median(both_d.iter().map(|d| d.0 .1).collect()), median(both_d.iter().map(|d| d.1 .1).collect())],
         n_speed_samples: both_v.len(),
         closing_speed_mae_mps: [median(both_v.iter().map(|v| v.0).collect()), median(both_v.iter().map(|v| v.1).collect())],
+        by_object,
     }
 }
 
@@ -682,6 +716,10 @@ mod tests {
         assert!(pa.unwrap().abs() < 1e-6 && (pb.unwrap() - 0.02).abs() < 1e-6, "{p:?}");
         assert_eq!(p.n_speed_samples, 0);
         assert_eq!(p.closing_speed_mae_mps, [None, None]);
+        assert_eq!(p.by_object.len(), 1);
+        let car = &p.by_object[0];
+        assert_eq!((car.track_id, car.n_distance_samples), (0, 3));
+        assert!((car.excess + 0.06).abs() < 1e-6, "a is 2 % better on each of the three: {car:?}");
         // Against itself, every sample pairs.
         assert_eq!(paired(&a, &a).n_distance_samples, a.n_distance_samples);
     }
