@@ -219,14 +219,13 @@ pub struct PairedObject {
 pub fn paired(a: &TrackingReport, b: &TrackingReport) -> PairedScores {
     let distances: HashMap<(u64, i64), (f64, f64)> = b.samples.distance_rel.iter().copied().collect();
     let speeds: HashMap<(u64, i64), f64> = b.samples.speed_err.iter().copied().collect();
-    let both_d: Vec<((f64, f64), (f64, f64))> =
-        a.samples.distance_rel.iter().filter_map(|(k, da)| Some((*da, *distances.get(k)?))).collect();
+    // (labelled track, a's errors, b's errors)
+    let both_d: Vec<(i64, (f64, f64), (f64, f64))> =
+        a.samples.distance_rel.iter().filter_map(|(k, da)| Some((k.1, *da, *distances.get(k)?))).collect();
     let both_v: Vec<(f64, f64)> = a.samples.speed_err.iter().filter_map(|(k, va)| Some((*va, *speeds.get(k)?))).collect();
     let mut objects: BTreeMap<i64, Vec<(f64, f64)>> = BTreeMap::new();
-    for (key, da) in &a.samples.distance_rel {
-        if let Some(db) = distances.get(key) {
-            objects.entry(key.1).or_default().push((da.1, db.1));
-        }
+    for (track_id, da, db) in &both_d {
+        objects.entry(*track_id).or_default().push((da.1, db.1));
     }
     let mut by_object: Vec<PairedObject> = objects
         .into_iter()
@@ -240,8 +239,8 @@ pub fn paired(a: &TrackingReport, b: &TrackingReport) -> PairedScores {
     by_object.sort_by(|a, b| b.excess.total_cmp(&a.excess));
     PairedScores {
         n_distance_samples: both_d.len(),
-        distance_abs_rel_median_raw: [median(both_d.iter().map(|d| d.0 .0).collect()), median(both_d.iter().map(|d| d.1 .0).collect())],
-        distance_abs_rel_median_smoothed: [median(both_d.iter().map(|d| d.0 .1).collect()), median(both_d.iter().map(|d| d.1 .1).collect())],
+        distance_abs_rel_median_raw: [median(both_d.iter().map(|d| d.1 .0).collect()), median(both_d.iter().map(|d| d.2 .0).collect())],
+        distance_abs_rel_median_smoothed: [median(both_d.iter().map(|d| d.1 .1).collect()), median(both_d.iter().map(|d| d.2 .1).collect())],
         n_speed_samples: both_v.len(),
         closing_speed_mae_mps: [median(both_v.iter().map(|v| v.0).collect()), median(both_v.iter().map(|v| v.1).collect())],
         by_object,
