@@ -219,8 +219,9 @@ pub struct PairedObject {
 pub fn paired(a: &TrackingReport, b: &TrackingReport) -> PairedScores {
     let distances: HashMap<(u64, i64), (f64, f64)> = b.samples.distance_rel.iter().copied().collect();
     let speeds: HashMap<(u64, i64), f64> = b.samples.speed_err.iter().copied().collect();
-    // (labelled track, a's errors, b's errors)
-    let both_d: Vec<(i64, (f64, f64), (f64, f64))> =
+    // (labelled track, a's errors, b's errors), each error (per-frame, smoothed).
+    type Errors = (f64, f64);
+    let both_d: Vec<(i64, Errors, Errors)> =
         a.samples.distance_rel.iter().filter_map(|(k, da)| Some((k.1, *da, *distances.get(k)?))).collect();
     let both_v: Vec<(f64, f64)> = a.samples.speed_err.iter().filter_map(|(k, va)| Some((*va, *speeds.get(k)?))).collect();
     let mut objects: BTreeMap<i64, Vec<(f64, f64)>> = BTreeMap::new();
