@@ -156,6 +156,15 @@ pub struct TrackerConfig {
     /// (frames 0–70, 40–113 and 77–147, scheduled): median errors of 1.3 % a frame after the
     /// reference to 2.7 % eight frames after, against 2.7–3.9 % for the detector's box.
     pub align_sigma_rel_per_s: f32,
+    /// Holds the error that the distances carried between depth frames share in the range
+    /// filter's state, as their bias ([`range`]'s module documentation), rather than taking
+    /// each as an independent reading; the size constant's sigma then counts each reading's box
+    /// too. Measured with `eval kitti-tracking --offsets 0,1,2,3,4,5,6 --compare every-frame`
+    /// on KITTI 0000 (frames 77–153, 40–119, 0–76, whole, through a 1.33× lens, played
+    /// backward), the paired smoothed distance errors went from 4.08, 4.52, 3.73, 3.74, 4.21 and
+    /// 5.27 % to 3.95, 4.68, 3.69, 3.43, 3.93 and 4.91 %, but near recall through the lens fell
+    /// from 97.7 to 96.9 % of every frame's, so it is off by default.
+    pub carry_bias: bool,
     /// Sigma of the camera's pitch about its mean over a carry (up to a keyframe interval),
     /// degrees: it moves the horizon, and so the distance a box's ground contact carries.
     /// KITTI 0000's inertial unit gives 0.16° about the 8-frame running mean.
@@ -190,6 +199,7 @@ impl Default for TrackerConfig {
             align_scale: true,
             align_sigma_rel: 0.018,
             align_sigma_rel_per_s: 0.03,
+            carry_bias: false,
             pitch_sigma_deg: 0.2,
             min_closing_speed_mps: 0.1,
             min_expansion_rate: 0.01,
@@ -472,6 +482,9 @@ struct Track {
     /// share its error ([`Track::constant_sigma_rel`]), so the next measured distance is gated
     /// and weighed against a prediction that holds it.
     carried: bool,
+    /// Carried readings on cut boxes were taken as independent readings since the last measured
+    /// distance ([`TrackerConfig::carry_bias`]): the next one widens the filter by their share.
+    cut_carried: bool,
     /// Not looked for this frame: neither hit nor missed.
     coasting: bool,
     /// The object's picture on the frame of its latest size constant, to carry its scale by.
@@ -567,6 +580,7 @@ impl Track {
             sizes: std::collections::VecDeque::with_capacity(SIZE_READINGS),
             offset_m: 0.0,
             carried: false,
+            cut_carried: false,
             coasting: false,
             reference: None,
             last_box: det.bbox,
@@ -610,8 +624,8 @@ impl Track {
         self.reference = align::Template::capture(frame, &det.bbox).map(|template| Reference { template, height, weight, age_s: 0.0 });
     }
 
-    /// The distance the box carries, and its relative sigma: the box's jitter and the size
-    /// constant's error, which shrinks with the readings behind it.
+    /// The distance the box carries, and its own relative sigma, the box's jitter (the size
+    /// constant's error comes beside it, [`Track::take_carried`]).
     ///
     /// By the box's scale, `K / h`, or by its width where the frame's top or bottom cuts it.
     /// Where both are cut, by its ground contact, `G / (y_bottom − y_horizon)`, which errs more:
@@ -645,13 +659,20 @@ impl Track {
         };
         let (z, jitter) = aligned().or(by_scale).or_else(by_ground)?;
         let z = (z + self.offset_m) as f32;
-        let sigma = jitter.hypot(self.constant_sigma_rel(config));
-        (z.is_finite() && z > 0.0).then_some((z, sigma))
+        (z.is_finite() && z > 0.0).then_some((z, jitter))
     }
 
     /// Relative sigma of the size constant: one measured distance's, shrinking with the
-    /// readings behind the median.
+    /// readings behind the median. With [`TrackerConfig::carry_bias`], each reading's box
+    /// height errs too (`K = Z · h`, the box's jitter `scale_sigma_rel`), which matters most
+    /// for a young track, whose constant rests on one or two boxes.
     fn constant_sigma_rel(&self, config: &TrackerConfig) -> f32 {
+        let one = if config.carry_bias { config.range_sigma_rel.hypot(config.scale_sigma_rel) } else { config.range_sigma_rel };
+        one / (self.sizes.len().max(1) as f32).sqrt()
+    }
+
+    /// The measured distances' share of the size constant's error.
+    fn depth_share_rel(&self, config: &TrackerConfig) -> f32 {
         config.range_sigma_rel / (self.sizes.len().max(1) as f32).sqrt()
     }
 
@@ -689,20 +710,42 @@ impl Track {
     /// starts afresh where it had only priors; after readings the size constant carried, the
     /// filter's distance first gets back the error they shared.
     fn measure(&mut self, z: f32, sigma: f32, gate: f32, ago_s: f64, config: &TrackerConfig) {
-        let shared = self.constant_sigma_rel(config);
-        if let Some(range) = self.range.as_mut().filter(|_| self.carried) {
+        let shared = self.depth_share_rel(config);
+        let independent = if config.carry_bias { self.cut_carried } else { self.carried };
+        if let Some(range) = self.range.as_mut().filter(|_| independent) {
             range.widen(shared);
         }
         self.carried = false;
+        self.cut_carried = false;
         self.take(z, sigma, gate, ago_s);
     }
 
-    /// A distance the size constant carried ([`RangeFilter::update_carried`]).
-    fn take_carried(&mut self, z: f32, sigma: f32, gate: f32) {
+    /// A distance the size constant carried, with its own relative sigma `jitter` beside the
+    /// constant's, on a box the frame or objects in front cut where `cut`.
+    ///
+    /// With [`TrackerConfig::carry_bias`], the first since a measured distance begins a carry
+    /// ([`RangeFilter::begin_carry`]) and the carried readings share its bias; a cut box's, which
+    /// comes beside a (weak) distance measured on it, is still an independent reading.
+    /// Otherwise every carried reading is one ([`RangeFilter::update_carried`]).
+    fn take_carried(&mut self, z: f32, jitter: f32, gate: f32, cut: bool, config: &TrackerConfig) {
+        let shared = self.constant_sigma_rel(config);
+        let depth_share = self.depth_share_rel(config);
         match &mut self.range {
-            Some(range) if !self.range_prior => range.update_carried(z, sigma, gate),
-            _ => self.take(z, sigma, gate, 0.0),
+            Some(range) if !self.range_prior && config.carry_bias && cut => {
+                range.update(z, jitter.hypot(depth_share), gate);
+                self.cut_carried = true;
+                return;
+            }
+            Some(range) if !self.range_prior && config.carry_bias => {
+                if !self.carried {
+                    range.begin_carry(shared);
+                }
+                range.update_carried(z, jitter, gate);
+            }
+            Some(range) if !self.range_prior => range.update_carried(z, jitter.hypot(shared), gate),
+            _ => self.take(z, jitter.hypot(shared), gate, 0.0),
         }
+        self.carried = true;
     }
 
     /// A reading into the range filter: measured or a prior's (carried ones come through
@@ -758,9 +801,8 @@ impl Track {
                 self.measure(z, config.range_sigma_rel, config.range_gate_sigma, 0.0, config);
                 None
             }
-            (None, Some((z, sigma))) => {
-                self.take_carried(z, sigma, config.range_gate_sigma);
-                self.carried = true;
+            (None, Some((z, jitter))) => {
+                self.take_carried(z, jitter, config.range_gate_sigma, measured.is_some(), config);
                 None
             }
             (None, None) => self.take_prior(det),

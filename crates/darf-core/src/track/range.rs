@@ -14,8 +14,17 @@
 //! between depth frames by its own size constant ([`RangeFilter::update_carried`]) say nothing
 //! new, so they do not break such a run: under a schedule that measures every 800 ms, the
 //! measurements are the run.
+//!
+//! Those carried distances all share one error, the size constant's. Taken as independent
+//! readings, a run of them pulls the distance onto that error and holds it there as if measured
+//! many times over, and [`RangeFilter::widen`] gives the error back only at the next measured
+//! distance. The state's third element can hold it instead: the carried distances' relative
+//! bias `b` (a carried distance reads `Z · (1 + b)`), which a carry starts afresh at the
+//! constant's sigma ([`RangeFilter::begin_carry`]); the carried distances then say how the
+//! distance changed, and only as much of where it is as the constant knows. Without a carry
+//! begun, `b` is 0 and known, and a carried distance is an independent reading.
 
-use nalgebra::{Matrix2, RowVector2, Vector2};
+use nalgebra::{Matrix2, Matrix3, RowVector3, Vector3};
 
 /// Sigma of the unknown initial rate of change, m/s: road traffic closes at up to tens of m/s.
 const INITIAL_SPEED_SIGMA: f64 = 10.0;
@@ -28,8 +37,10 @@ const GATE_AFTER: u32 = 3;
 
 #[derive(Debug, Clone)]
 pub(super) struct RangeFilter {
-    x: Vector2<f64>,
-    p: Matrix2<f64>,
+    /// `[Z, Ż, b]`: distance, rate, and the relative bias of the distances carried since the
+    /// last measured one.
+    x: Vector3<f64>,
+    p: Matrix3<f64>,
     /// Measurements taken; one gives a distance, two a rate.
     updates: u32,
     /// Seconds since the last measurement.
@@ -48,9 +59,12 @@ impl RangeFilter {
     pub(super) fn new(z: f32, sigma_rel: f32) -> Option<Self> {
         let z = usable(z)?;
         let sz = f64::from(sigma_rel) * z;
+        let mut p = Matrix3::zeros();
+        p[(0, 0)] = sz * sz;
+        p[(1, 1)] = INITIAL_SPEED_SIGMA * INITIAL_SPEED_SIGMA;
         Some(RangeFilter {
-            x: Vector2::new(z, 0.0),
-            p: Matrix2::new(sz * sz, 0.0, 0.0, INITIAL_SPEED_SIGMA * INITIAL_SPEED_SIGMA),
+            x: Vector3::new(z, 0.0, 0.0),
+            p,
             updates: 1,
             since_update: 0.0,
             rejected: 0,
@@ -58,9 +72,10 @@ impl RangeFilter {
     }
 
     pub(super) fn predict(&mut self, dt: f64, accel_sigma: f32) {
-        let f = Matrix2::new(1.0, dt, 0.0, 1.0);
+        let f = Matrix3::new(1.0, dt, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0);
         let q = f64::from(accel_sigma).powi(2);
-        let noise = Matrix2::new(dt.powi(3) / 3.0, dt * dt / 2.0, dt * dt / 2.0, dt) * q;
+        let mut noise = Matrix3::zeros();
+        noise.fixed_view_mut::<2, 2>(0, 0).copy_from(&(Matrix2::new(dt.powi(3) / 3.0, dt * dt / 2.0, dt * dt / 2.0, dt) * q));
         self.x = f * self.x;
         self.p = f * self.p * f.transpose() + noise;
         self.since_update += dt;
@@ -80,17 +95,45 @@ impl RangeFilter {
         self.correct(z, sigma_rel, gate_sigma, ago_s, false);
     }
 
-    /// [`update`](Self::update) with a distance the track carried from its own measurements:
-    /// taken alike, but an accepted one does not end a run of skipped measurements.
+    /// Starts a carry: the distances carried from now on share an error of `shared_rel`
+    /// (relative sigma), unknown to the filter and apart from everything it holds.
+    pub(super) fn begin_carry(&mut self, shared_rel: f32) {
+        self.x[2] = 0.0;
+        for k in 0..3 {
+            self.p[(2, k)] = 0.0;
+            self.p[(k, 2)] = 0.0;
+        }
+        self.p[(2, 2)] = f64::from(shared_rel).powi(2);
+    }
+
+    /// [`update`](Self::update) with a distance the track carried from its own measurements,
+    /// `Z · (1 + b)` with its own sigma `sigma_rel` beside the carry's shared one
+    /// ([`begin_carry`](Self::begin_carry)); an accepted one does not end a run of skipped
+    /// measurements.
     pub(super) fn update_carried(&mut self, z: f32, sigma_rel: f32, gate_sigma: f32) {
         self.correct(z, sigma_rel, gate_sigma, 0.0, true);
+    }
+
+    /// Adds `(rel · Z)²` to the distance's variance: an error the filter's readings shared, which
+    /// its covariance, built as if each reading erred on its own, does not hold.
+    pub(super) fn widen(&mut self, rel: f32) {
+        let extra = (f64::from(rel) * self.x[0]).powi(2);
+        if extra.is_finite() {
+            self.p[(0, 0)] += extra;
+        }
     }
 
     fn correct(&mut self, z: f32, sigma_rel: f32, gate_sigma: f32, ago_s: f64, carried: bool) {
         let Some(zm) = usable(z) else { return };
         let ago = if ago_s.is_finite() { ago_s.max(0.0) } else { 0.0 };
-        let h = RowVector2::new(1.0, -ago);
-        let expected = (h * self.x)[0];
+        // Measured: `Z − ago·Ż`; carried: `Z · (1 + b)`, linearised about the state.
+        let (h, expected) = if carried {
+            let (z, b) = (self.x[0], self.x[2]);
+            (RowVector3::new(1.0 + b, 0.0, z), z * (1.0 + b))
+        } else {
+            let h = RowVector3::new(1.0, -ago, 0.0);
+            (h, (h * self.x)[0])
+        };
         let scale = if expected > 0.0 { expected } else { zm };
         let sz = f64::from(sigma_rel) * scale;
         let ph = self.p * h.transpose();
@@ -102,7 +145,8 @@ impl RangeFilter {
         if gate_sigma > 0.0 && self.updates >= GATE_AFTER && innovation.abs() > f64::from(gate_sigma) * s.sqrt() {
             self.rejected += 1;
             if self.rejected >= RESTART_AFTER {
-                if let Some(fresh) = RangeFilter::new(z, sigma_rel) {
+                let shared = if carried { self.p[(2, 2)].sqrt() as f32 } else { 0.0 };
+                if let Some(fresh) = RangeFilter::new(z, sigma_rel.hypot(shared)) {
                     *self = fresh;
                 }
             }
@@ -119,15 +163,6 @@ impl RangeFilter {
             self.p = (p + p.transpose()) * 0.5;
             self.updates += 1;
             self.since_update = self.since_update.min(ago);
-        }
-    }
-
-    /// Adds `(rel · Z)²` to the distance's variance: an error the filter's readings shared, which
-    /// its covariance, built as if each reading erred on its own, does not hold.
-    pub(super) fn widen(&mut self, rel: f32) {
-        let extra = (f64::from(rel) * self.x[0]).powi(2);
-        if extra.is_finite() {
-            self.p[(0, 0)] += extra;
         }
     }
 
@@ -149,7 +184,7 @@ impl RangeFilter {
             return None;
         }
         // First-order propagation with the Jacobian [∂/∂Z, ∂/∂Ż] = [Ż/Z², −1/Z].
-        let j = RowVector2::new(v / (z * z), -1.0 / z);
+        let j = RowVector3::new(v / (z * z), -1.0 / z, 0.0);
         let var = (j * self.p * j.transpose())[0];
         let rate = -v / z;
         (rate.is_finite() && var.is_finite()).then_some((rate, var.max(0.0)))
@@ -229,6 +264,34 @@ mod tests {
             }
         }
         assert_eq!(f.distance(), 30.0, "{f:?}");
+    }
+
+    #[test]
+    fn a_carry_s_shared_error_is_not_taken_as_measured_many_times() {
+        // At 20 m, measured; then eight carried distances that all read 8 % far, as a size
+        // constant 8 % off carries them.
+        let run = |bias: bool| {
+            let mut f = RangeFilter::new(20.0, 0.05).unwrap();
+            for _ in 0..10 {
+                f.predict(0.1, 2.0);
+                f.update(20.0, 0.05, 3.0);
+            }
+            if bias {
+                f.begin_carry(0.05);
+            }
+            for _ in 0..8 {
+                f.predict(0.1, 2.0);
+                f.update_carried(21.6, if bias { 0.02 } else { 0.02f32.hypot(0.05) }, 3.0);
+            }
+            f.distance()
+        };
+        let (independent, shared) = (run(false), run(true));
+        assert!(independent > 20.9, "independent readings pull the distance onto their error: {independent}");
+        assert!(shared < 20.7, "a shared bias mostly stays a bias: {shared}");
+        // Without a carry begun, the bias is known to be 0: a carried distance counts in full.
+        let mut f = RangeFilter::new(20.0, 0.05).unwrap();
+        f.update_carried(21.0, 0.05, 0.0);
+        assert!((f.distance() - 20.5).abs() < 0.01, "{f:?}");
     }
 
     #[test]
