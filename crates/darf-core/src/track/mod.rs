@@ -482,9 +482,10 @@ struct Track {
     /// share its error ([`Track::constant_sigma_rel`]), so the next measured distance is gated
     /// and weighed against a prediction that holds it.
     carried: bool,
-    /// Carried readings on cut boxes were taken as independent readings since the last measured
-    /// distance ([`TrackerConfig::carry_bias`]): the next one widens the filter by their share.
-    cut_carried: bool,
+    /// Carried readings were taken as independent readings since the last measured distance
+    /// (all of them, or with [`TrackerConfig::carry_bias`] those of cut boxes): the next one
+    /// widens the filter by their share.
+    carried_apart: bool,
     /// Not looked for this frame: neither hit nor missed.
     coasting: bool,
     /// The object's picture on the frame of its latest size constant, to carry its scale by.
@@ -580,7 +581,7 @@ impl Track {
             sizes: std::collections::VecDeque::with_capacity(SIZE_READINGS),
             offset_m: 0.0,
             carried: false,
-            cut_carried: false,
+            carried_apart: false,
             coasting: false,
             reference: None,
             last_box: det.bbox,
@@ -711,12 +712,11 @@ impl Track {
     /// filter's distance first gets back the error they shared.
     fn measure(&mut self, z: f32, sigma: f32, gate: f32, ago_s: f64, config: &TrackerConfig) {
         let shared = self.depth_share_rel(config);
-        let independent = if config.carry_bias { self.cut_carried } else { self.carried };
-        if let Some(range) = self.range.as_mut().filter(|_| independent) {
+        if let Some(range) = self.range.as_mut().filter(|_| self.carried_apart) {
             range.widen(shared);
         }
         self.carried = false;
-        self.cut_carried = false;
+        self.carried_apart = false;
         self.take(z, sigma, gate, ago_s);
     }
 
@@ -733,7 +733,7 @@ impl Track {
         match &mut self.range {
             Some(range) if !self.range_prior && config.carry_bias && cut => {
                 range.update(z, jitter.hypot(depth_share), gate);
-                self.cut_carried = true;
+                self.carried_apart = true;
                 return;
             }
             Some(range) if !self.range_prior && config.carry_bias => {
@@ -742,8 +742,14 @@ impl Track {
                 }
                 range.update_carried(z, jitter, gate);
             }
-            Some(range) if !self.range_prior => range.update_carried(z, jitter.hypot(shared), gate),
-            _ => self.take(z, jitter.hypot(shared), gate, 0.0),
+            Some(range) if !self.range_prior => {
+                range.update_carried(z, jitter.hypot(shared), gate);
+                self.carried_apart = true;
+            }
+            _ => {
+                self.take(z, jitter.hypot(shared), gate, 0.0);
+                self.carried_apart = !config.carry_bias;
+            }
         }
         self.carried = true;
     }

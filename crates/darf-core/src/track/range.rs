@@ -24,7 +24,7 @@
 //! distance changed, and only as much of where it is as the constant knows. Without a carry
 //! begun, `b` is 0 and known, and a carried distance is an independent reading.
 
-use nalgebra::{Matrix2, Matrix3, RowVector3, Vector3};
+use nalgebra::{Matrix3, RowVector3, Vector3};
 
 /// Sigma of the unknown initial rate of change, m/s: road traffic closes at up to tens of m/s.
 const INITIAL_SPEED_SIGMA: f64 = 10.0;
@@ -74,8 +74,8 @@ impl RangeFilter {
     pub(super) fn predict(&mut self, dt: f64, accel_sigma: f32) {
         let f = Matrix3::new(1.0, dt, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0);
         let q = f64::from(accel_sigma).powi(2);
-        let mut noise = Matrix3::zeros();
-        noise.fixed_view_mut::<2, 2>(0, 0).copy_from(&(Matrix2::new(dt.powi(3) / 3.0, dt * dt / 2.0, dt * dt / 2.0, dt) * q));
+        let (a, b) = (dt.powi(3) / 3.0, dt * dt / 2.0);
+        let noise = Matrix3::new(a, b, 0.0, b, dt, 0.0, 0.0, 0.0, 0.0) * q;
         self.x = f * self.x;
         self.p = f * self.p * f.transpose() + noise;
         self.since_update += dt;
