@@ -40,6 +40,7 @@ fn scene(objects: usize) -> Vec<Vec<TrackInput>> {
                         cut: Default::default(),
                         horizon: None,
                         prior: None,
+                        articulated: i % 2 == 0,
                     }
                 })
                 .collect()

@@ -24,6 +24,11 @@ const SAMPLES_TALL: f32 = 32.0;
 const MIN_HEIGHT_PX: f32 = 16.0;
 /// Share of the box trimmed off each side for the template: its edges show background.
 const INSET: f32 = 0.1;
+/// How far down a person's box, as a share of its height from the top, the picture keeps its
+/// shape: head and torso. Below that the legs swing as they walk or pedal, and a template
+/// holding them aligns to their pose: on a cyclist seen from behind the box's bottom moves
+/// between his lower foot and the wheel, and the whole box's picture shrank with it.
+pub(super) const UPPER_BODY: f32 = 0.58;
 /// Margin of the current window around the box, as a share of its size: room for the warp
 /// to move.
 const MARGIN: f32 = 0.25;
@@ -146,8 +151,10 @@ fn normalise(values: &mut [f32]) -> Option<f32> {
 }
 
 impl Template {
-    /// The object in `bbox` on `frame`; `None` for a box too small or too flat to align.
-    pub(super) fn capture(frame: &RgbImage, bbox: &BBox) -> Option<Template> {
+    /// The object in `bbox` on `frame`, the rows down to `rigid` of the box's height (1 for
+    /// the whole box, [`UPPER_BODY`] for a person); `None` for a box too small or too flat to
+    /// align.
+    pub(super) fn capture(frame: &RgbImage, bbox: &BBox, rigid: f32) -> Option<Template> {
         let height = bbox.height();
         if !(height.is_finite() && height >= MIN_HEIGHT_PX && bbox.width() >= MIN_HEIGHT_PX / 2.0) {
             return None;
@@ -163,7 +170,8 @@ impl Template {
         let mut values = Vec::new();
         let mut gradients = Vec::new();
         let (nx, ny) = (half_w.floor() as i32, half_h.floor() as i32);
-        for j in -ny..=ny {
+        let bottom = (rigid.min(1.0 - INSET) - 0.5) * height / spacing;
+        for j in (-ny..=ny).take_while(|&j| j as f32 <= bottom) {
             for i in -nx..=nx {
                 let (u, v) = (i as f32, j as f32);
                 let (x, y) = (wcx + u, wcy + v);
@@ -286,7 +294,7 @@ mod tests {
 
     #[test]
     fn measures_the_growth_that_a_jittery_box_misstates() {
-        let t = Template::capture(&scene(200.0, 150.0, 60.0), &object_box(200.0, 150.0, 60.0)).expect("a template");
+        let t = Template::capture(&scene(200.0, 150.0, 60.0), &object_box(200.0, 150.0, 60.0), 1.0).expect("a template");
         // Grown by 12 % and moved; the detector's box 4 % short and 3 px off.
         let now = scene(210.0, 146.0, 67.2);
         let jittered = BBox::new(210.0 - 0.6 * 64.5 + 3.0, 146.0 - 0.5 * 64.5, 210.0 + 0.6 * 64.5 + 3.0, 146.0 + 0.5 * 64.5);
@@ -294,9 +302,49 @@ mod tests {
         assert!((s / 1.12 - 1.0).abs() < 0.01, "scale {s}");
     }
 
+    /// A person `size` px tall centred at (cx, cy): a textured head and torso over two legs
+    /// whose stride (`stride`, a share of the height) sets how far apart their feet are and how
+    /// high the rear one is lifted.
+    fn walker(cx: f32, cy: f32, size: f32, stride: f32) -> RgbImage {
+        RgbImage::from_fn(400, 300, |x, y| {
+            let (u, v) = ((x as f32 + 0.5 - cx) / size, (y as f32 + 0.5 - cy) / size);
+            let grey = Rgb([90, 90, 90]);
+            if u.abs() > 0.25 || v.abs() > 0.5 {
+                return grey;
+            }
+            if v < 0.05 {
+                let t = (17.0 * u).sin() * (9.0 * v).cos() + (23.0 * u + 5.0 * v).sin() * 0.5 + (19.0 * v - 7.0 * u).cos() * 0.7;
+                let g = (128.0 + 60.0 * t).clamp(0.0, 255.0) as u8;
+                return Rgb([g, g / 2 + 40, 255 - g]);
+            }
+            // Each leg swings about the hip, the rear foot lifted by the stride.
+            let down = v - 0.05;
+            let front = (u - 0.08 - stride * down).abs() < 0.05;
+            let rear = (u + 0.08 + stride * down).abs() < 0.05 && v < 0.5 - stride;
+            if front || rear { Rgb([30, 30, 140]) } else { grey }
+        })
+    }
+
+    #[test]
+    fn a_person_s_upper_body_keeps_the_scale_that_a_stride_changes() {
+        let reference = walker(200.0, 150.0, 100.0, 0.0);
+        let then = BBox::new(175.0, 100.0, 225.0, 200.0);
+        let upper = Template::capture(&reference, &then, UPPER_BODY).expect("an upper-body template");
+        // The same distance, one stride on: the box ends at the lifted foot, 12 % short.
+        let now = walker(204.0, 150.0, 100.0, 0.12);
+        let short = BBox::new(179.0, 100.0, 229.0, 188.0);
+        let s = upper.scale_in(&now, &short).expect("aligned");
+        assert!((s - 1.0).abs() < 0.015, "upper body: scale {s}");
+        // The whole box's picture, legs and all, fails to align or aligns to the stride: the
+        // track would fall back on the box, 12 % short.
+        let whole = Template::capture(&reference, &then, 1.0).expect("a whole-box template");
+        let w = whole.scale_in(&now, &short);
+        assert!(w.is_none_or(|w| (w - 1.0).abs() > 0.03), "whole box: scale {w:?}");
+    }
+
     #[test]
     fn exposure_changes_do_not_move_the_scale() {
-        let t = Template::capture(&scene(200.0, 150.0, 80.0), &object_box(200.0, 150.0, 80.0)).unwrap();
+        let t = Template::capture(&scene(200.0, 150.0, 80.0), &object_box(200.0, 150.0, 80.0), 1.0).unwrap();
         let mut brighter = scene(200.0, 150.0, 72.0);
         for p in brighter.pixels_mut() {
             p.0 = p.0.map(|c| (f32::from(c) * 0.8 + 30.0) as u8);
@@ -308,10 +356,10 @@ mod tests {
     #[test]
     fn refuses_what_it_cannot_align() {
         let frame = scene(200.0, 150.0, 60.0);
-        assert!(Template::capture(&frame, &object_box(200.0, 150.0, 10.0)).is_none(), "too small");
+        assert!(Template::capture(&frame, &object_box(200.0, 150.0, 10.0), 1.0).is_none(), "too small");
         let flat = RgbImage::from_pixel(400, 300, Rgb([90, 90, 90]));
-        assert!(Template::capture(&flat, &object_box(200.0, 150.0, 60.0)).is_none(), "nothing to align");
-        let t = Template::capture(&frame, &object_box(200.0, 150.0, 60.0)).unwrap();
+        assert!(Template::capture(&flat, &object_box(200.0, 150.0, 60.0), 1.0).is_none(), "nothing to align");
+        let t = Template::capture(&frame, &object_box(200.0, 150.0, 60.0), 1.0).unwrap();
         // Something else in the box: no alignment, rather than a scale.
         let other = RgbImage::from_fn(400, 300, |x, y| {
             let g = (((x / 7) + (y / 5)) % 2 * 200) as u8;

@@ -34,7 +34,7 @@
 //!     let z = 20.0 - 2.0 * t as f32; // approaching at 2 m/s
 //!     let h = 1500.0 / z; // the box grows as 1 / Z
 //!     let bbox = BBox::new(600.0 - h, 300.0 - h / 2.0, 600.0 + h, 300.0 + h / 2.0);
-//!     let out = tracker.update(t, &[TrackInput { bbox, confidence: 0.9, class_id: 2, distance_m: Some(z), centre_offset_m: 0.0, cut: Default::default(), horizon: None, prior: None }]);
+//!     let out = tracker.update(t, &[TrackInput { bbox, confidence: 0.9, class_id: 2, distance_m: Some(z), centre_offset_m: 0.0, cut: Default::default(), horizon: None, prior: None, articulated: false }]);
 //!     // A track is reported once it has been seen `min_hits` (3) frames in a row.
 //!     assert_eq!(out[0].is_some(), frame >= 2);
 //!     if let Some(info) = out[0] {
@@ -292,6 +292,16 @@ pub struct TrackInput {
     /// object first seen between depth frames is ranged at once.
     #[serde(default)]
     pub prior: Option<(f32, f32)>,
+    /// The object moves its limbs ([`articulated`]): only its upper body's picture is aligned
+    /// to carry its scale.
+    #[serde(default)]
+    pub articulated: bool,
+}
+
+/// Whether a detector's `class` is a person, whose legs change the box's shape as they walk or
+/// pedal ([`TrackInput::articulated`]).
+pub fn articulated(class: &str) -> bool {
+    class == "person"
 }
 
 /// The horizon's row above a box, for ranging by its ground contact.
@@ -494,6 +504,8 @@ struct Track {
     last_box: BBox,
     /// The latest matched detection's horizon.
     last_horizon: Option<Horizon>,
+    /// [`TrackInput::articulated`], from its first detection.
+    articulated: bool,
 }
 
 /// An object's picture at its latest measured distance ([`TrackerConfig::align_scale`]).
@@ -586,6 +598,7 @@ impl Track {
             reference: None,
             last_box: det.bbox,
             last_horizon: det.horizon,
+            articulated: det.articulated,
         };
         let filtered = track.kf.bbox();
         track.add_size(det, filtered.height(), filtered.y2);
@@ -622,7 +635,8 @@ impl Track {
     /// with its box height then estimated at `height`, worth `weight` boxes.
     fn take_reference(&mut self, det: &TrackInput, frame: Option<&RgbImage>, config: &TrackerConfig, height: f64, weight: f64) {
         let (Some(frame), true, Some(_)) = (frame, config.align_scale, det.whole_distance()) else { return };
-        self.reference = align::Template::capture(frame, &det.bbox).map(|template| Reference { template, height, weight, age_s: 0.0 });
+        let rigid = if self.articulated { align::UPPER_BODY } else { 1.0 };
+        self.reference = align::Template::capture(frame, &det.bbox, rigid).map(|template| Reference { template, height, weight, age_s: 0.0 });
     }
 
     /// The distance the box carries, and its own relative sigma, the box's jitter (the size
@@ -1123,6 +1137,7 @@ impl Tracker {
                 cut,
                 horizon: sighting.horizon,
                 prior: None,
+                articulated: track.articulated,
             };
             track.add_size(&det, sighting.height_px, sighting.bottom_y);
         }
@@ -1171,6 +1186,7 @@ impl Tracker {
                 cut: Cut::among(&d.class, &d.bbox, &objects, result.width, result.height),
                 horizon: horizon(&d.bbox),
                 prior: size.and_then(|size| size.prior(d.class_id, &d.class, &d.bbox, (result.width, result.height))),
+                articulated: articulated(&d.class),
             })
             .collect();
         // A box whose centre has left the frame cannot be seen: the track is missed, not
@@ -1265,6 +1281,7 @@ mod tests {
             cut: Cut::default(),
             horizon: None,
             prior: None,
+            articulated: false,
         }
     }
 
@@ -1475,6 +1492,7 @@ mod tests {
                 cut: if whole { Cut::default() } else { Cut { vertical: true, horizontal: true, bottom: false, hidden: false } },
                 horizon: Some(horizon),
                 prior: None,
+                articulated: false,
             };
             let info = tracker.update(t, &[det])[0];
             if k >= 3 && k % 8 != 0 {
