@@ -21,8 +21,9 @@
 //! the depth map sees a sliver of it beside its occluder's edge.
 //!
 //! Between depth frames a track's distance is carried by its object's scale change: the
-//! picture in its box, aligned against the frame of its last measured distance (`align.rs`,
-//! [`TrackerConfig::align_scale`]), or the box's height where that fails.
+//! picture in its box (a person's upper body, [`TrackInput::articulated`]), aligned against the
+//! frame of its last measured distance (`align.rs`, [`TrackerConfig::align_scale`]), or the
+//! box's height where that fails.
 //!
 //! ```
 //! use darf_core::track::{TrackInput, Tracker, TrackerConfig};
