@@ -301,6 +301,13 @@ pub struct TrackInput {
 
 /// Whether a detector's `class` is a person, whose legs change the box's shape as they walk or
 /// pedal ([`TrackInput::articulated`]).
+///
+/// ```
+/// use darf_core::track::articulated;
+///
+/// assert!(articulated("person"));
+/// assert!(!articulated("car") && !articulated("bicycle"));
+/// ```
 pub fn articulated(class: &str) -> bool {
     class == "person"
 }
