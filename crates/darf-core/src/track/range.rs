@@ -59,12 +59,9 @@ impl RangeFilter {
     pub(super) fn new(z: f32, sigma_rel: f32) -> Option<Self> {
         let z = usable(z)?;
         let sz = f64::from(sigma_rel) * z;
-        let mut p = Matrix3::zeros();
-        p[(0, 0)] = sz * sz;
-        p[(1, 1)] = INITIAL_SPEED_SIGMA * INITIAL_SPEED_SIGMA;
         Some(RangeFilter {
             x: Vector3::new(z, 0.0, 0.0),
-            p,
+            p: Matrix3::from_diagonal(&Vector3::new(sz * sz, INITIAL_SPEED_SIGMA * INITIAL_SPEED_SIGMA, 0.0)),
             updates: 1,
             since_update: 0.0,
             rejected: 0,
@@ -99,10 +96,8 @@ impl RangeFilter {
     /// (relative sigma), unknown to the filter and apart from everything it holds.
     pub(super) fn begin_carry(&mut self, shared_rel: f32) {
         self.x[2] = 0.0;
-        for k in 0..3 {
-            self.p[(2, k)] = 0.0;
-            self.p[(k, 2)] = 0.0;
-        }
+        self.p.fill_row(2, 0.0);
+        self.p.fill_column(2, 0.0);
         self.p[(2, 2)] = f64::from(shared_rel).powi(2);
     }
 
