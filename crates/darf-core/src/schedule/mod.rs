@@ -6,11 +6,14 @@
 //!
 //! - **Depth** every `depth_interval_ms`, and early (at least `early_depth_gap_ms` after the
 //!   last) when the picture jumps or a confirmed track near enough to watch has no distance yet
-//!   (something new came into view that its class's size cannot range). Between depth frames a
-//!   detection's distance is its track's, carried by the box's scale (`K / h`, `K` the object's
-//!   size constant from its measured distances) through the range filter, or by its class's size
-//!   ([`crate::ranging::size`]) until one is measured, so every frame still has distances, closing
-//!   speeds and times to collision.
+//!   (something new came into view that its class's size cannot range); with `rerange_missed`,
+//!   also once per pass on the cadence when a near track that pass did not range (the detector
+//!   missed it on that frame) is seen again: a *re-ranging* pass, which ranges only such tracks
+//!   and keeps the cadence, so that a missed frame does not double the track's carry. Between
+//!   depth frames a detection's distance is its track's, carried by the box's scale (`K / h`,
+//!   `K` the object's size constant from its measured distances) through the range filter, or
+//!   by its class's size ([`crate::ranging::size`]) until one is measured, so every frame still
+//!   has distances, closing speeds and times to collision.
 //! - **Full-frame detection** every `keyframe_interval_ms`, on the first frame and when the
 //!   picture jumps ([`ChangeDetector`]).
 //! - **Between keyframes, detection only where it matters**: crops around the predicted boxes of
@@ -105,8 +108,8 @@ pub struct ScheduleConfig {
     pub mode: ScheduleMode,
     /// The depth net runs at least this often, ms.
     pub depth_interval_ms: f64,
-    /// An early depth pass (a jump, a new object without distance) comes at least this long
-    /// after the last, ms.
+    /// An early depth pass (a jump, a new object without distance, a near track the last
+    /// pass missed) comes at least this long after the last, ms.
     pub early_depth_gap_ms: f64,
     /// The detector looks at the whole frame at least this often, ms.
     pub keyframe_interval_ms: f64,
@@ -144,6 +147,12 @@ pub struct ScheduleConfig {
     pub jump_ratio: f32,
     /// …and at least this many grey levels above it.
     pub jump_floor: f32,
+    /// A near track the last depth pass on the cadence did not range (the detector missed it on
+    /// that frame) asks for a re-ranging pass when it is seen again, at most one per pass on
+    /// the cadence, which ranges only such tracks: without it, one missed frame doubles the
+    /// track's carry. Off by default: on KITTI 0000 it made distances better on five of six
+    /// drives but kept fewer near objects on four (see the README).
+    pub rerange_missed: bool,
     /// The depth net runs on its own thread beside the frames ([`crate::stream`]), so that a
     /// pass does not hold up the frames behind it; its map comes in a frame or so later, which
     /// on KITTI 0000 costs 0.6 points of distance error (see the README).
@@ -168,6 +177,7 @@ impl Default for ScheduleConfig {
             unexplained_max_share: 0.1,
             jump_ratio: 8.0,
             jump_floor: 6.0,
+            rerange_missed: false,
             depth_async: false,
         }
     }
@@ -275,7 +285,10 @@ pub struct Scheduler {
     /// Track at all (`tracker.enabled`); without tracks nothing can be skipped.
     tracking: bool,
     change: ChangeDetector,
+    /// The last depth pass's time (the early gap counts from it), and the last one's that
+    /// kept the cadence (every pass but a re-ranging one).
     last_depth_s: Option<f64>,
+    cadence_s: Option<f64>,
     last_full_s: Option<f64>,
     near: Vec<NearComponent>,
     /// Near detections of the last full-frame pass that were too weak to start a track (but
@@ -285,6 +298,13 @@ pub struct Scheduler {
     depth: Option<Arc<DepthMap>>,
     jump: bool,
     wants_depth: bool,
+    /// A near track the last pass on the cadence did not range has been seen: one more pass,
+    /// for such tracks only ([`Scheduler::missed_by_depth`]).
+    wants_rerange: bool,
+    /// …and has asked since that pass (once per pass).
+    reranged: bool,
+    /// This frame's depth pass is a re-ranging one.
+    rerange_pass: bool,
     /// A depth pass computing beside the frames ([`depth_sent`](Self::depth_sent)).
     late: Option<LateDepth>,
     /// The time of the last frame finished, s.
@@ -313,6 +333,9 @@ struct LateDepth {
     sightings: Option<Sightings>,
     /// The picture jumped since: the map is of another scene.
     stale: bool,
+    /// A re-ranging pass: it ranges only the tracks without a distance measured since this
+    /// time, s.
+    unranged_since: Option<f64>,
 }
 
 impl Scheduler {
@@ -329,12 +352,16 @@ impl Scheduler {
             tracker: Tracker::new(tracker.clone()),
             tracking: tracker.enabled,
             last_depth_s: None,
+            cadence_s: None,
             last_full_s: None,
             near: Vec::new(),
             weak: Vec::new(),
             depth: None,
             jump: false,
             wants_depth: false,
+            wants_rerange: false,
+            reranged: false,
+            rerange_pass: false,
             late: None,
             last_t: None,
             counts: ScheduleCounts::default(),
@@ -378,6 +405,7 @@ impl Scheduler {
             ScheduleMode::EveryFrame => true,
             ScheduleMode::Interval => false,
             ScheduleMode::Adaptive => {
+                self.rerange_pass = false;
                 self.jump = self.change.update(frame).1;
                 self.counts.jumps += u64::from(self.jump);
                 if let Some(late) = &mut self.late {
@@ -386,13 +414,22 @@ impl Scheduler {
                     self.wants_depth |= self.jump;
                     return Ok(false);
                 }
-                let early = (self.jump || self.wants_depth) && since(self.last_depth_s) >= self.config.early_depth_gap_ms;
-                since(self.last_depth_s) >= self.config.depth_interval_ms - CADENCE_SLACK_MS || early
+                let gap = since(self.last_depth_s) >= self.config.early_depth_gap_ms;
+                let due = since(self.cadence_s) >= self.config.depth_interval_ms - CADENCE_SLACK_MS;
+                let early = (self.jump || self.wants_depth) && gap;
+                if due || early {
+                    self.cadence_s = Some(t);
+                    self.reranged = false;
+                }
+                // A re-ranging pass keeps the cadence: the tracks it ranges missed their pass.
+                self.rerange_pass = self.wants_rerange && gap && !due && !early;
+                due || early || self.rerange_pass
             }
         };
         if depth {
             self.last_depth_s = Some(t);
             self.wants_depth = false;
+            self.wants_rerange = false;
         }
         Ok(depth)
     }
@@ -402,7 +439,8 @@ impl Scheduler {
     /// on a later frame ([`ScheduledDepth::Earlier`](crate::pipeline::ScheduledDepth::Earlier)). No other
     /// pass is asked for until it has come in ([`depth_arrived`](Self::depth_arrived)).
     pub fn depth_sent(&mut self, t: f64) {
-        self.late = Some(LateDepth { t, sightings: None, stale: false });
+        let unranged_since = self.cadence_s.filter(|_| self.rerange_pass);
+        self.late = Some(LateDepth { t, sightings: None, stale: false, unranged_since });
     }
 
     /// The pass sent at `t` is in: the tracks its frame matched, to range against its map, or
@@ -411,7 +449,11 @@ impl Scheduler {
         let late = self.late.take().filter(|l| l.t == t && !l.stale)?;
         // The map ranges the tracks that asked for it; the next frames ask again if need be.
         self.wants_depth = false;
-        Some(late.sightings.unwrap_or_default())
+        let mut sightings = late.sightings.unwrap_or_default();
+        if let Some(since) = late.unranged_since {
+            sightings.tracks.retain(|s| !self.tracker.ranged_since(s, since));
+        }
+        Some(sightings)
     }
 
     /// A distance ranged late for a sighting ([`Tracker::add_sighting_distance`]).
@@ -560,6 +602,9 @@ impl Scheduler {
         }
         // Every frame looks at all DARF keeps, as on still images: a track it misses is missed.
         let full = ran.detect == DetectPass::Full || self.config.mode == ScheduleMode::EveryFrame;
+        if let Some(since) = self.cadence_s.filter(|_| self.rerange_pass && ran.depth && ran.depth_frame.is_none()) {
+            self.tracker.range_only_unranged_since(since);
+        }
         self.tracker.track_result_searched(
             result,
             t,
@@ -591,11 +636,35 @@ impl Scheduler {
             self.wants_depth |= result.detections.iter().any(|d| {
                 d.track_id.is_some() && !d.predicted && d.distance_m.is_none() && self.may_be_near(None, d.class_id, &d.bbox, frame_h)
             });
+            if self.config.rerange_missed && !self.reranged && self.late.is_none() && self.missed_by_depth(result) {
+                self.wants_rerange = true;
+                self.reranged = true;
+            }
         }
         if let Some(late) = self.late.as_mut().filter(|l| l.t == t && l.sightings.is_none()) {
             let objects = result.detections.iter().filter(|d| !d.predicted).map(|d| (d.class.clone(), d.bbox)).collect();
             late.sightings = Some(Sightings { objects, tracks: self.tracker.sightings() });
         }
+    }
+
+    /// Whether a near track seen on this frame has no distance from the last depth pass on the
+    /// cadence, though it had one before: the detector missed it on that pass's frame (a weak
+    /// or hidden box), or its box gave no distance. Its size constant would carry it until the
+    /// pass after next, drifting by the constant's error, so it asks for one more pass, which
+    /// ranges only such tracks (the others keep their one reading per interval).
+    fn missed_by_depth(&self, result: &FrameResult) -> bool {
+        let Some(cadence) = self.cadence_s else { return false };
+        let missed: Vec<u64> = self
+            .tracker
+            .tracks()
+            .filter(|v| v.ranged_at_s.is_some_and(|at| at < cadence - CADENCE_SLACK_MS / 1e3))
+            .map(|v| v.track_id)
+            .collect();
+        result.detections.iter().any(|d| {
+            !d.predicted
+                && d.track_id.is_some_and(|id| missed.contains(&id))
+                && self.may_be_near(d.distance_m, d.class_id, &d.bbox, result.height)
+        })
     }
 
     /// The nearest an object plausibly is: its track's `distance_m`, else the size method's
@@ -614,12 +683,16 @@ impl Scheduler {
         self.tracker.reset();
         self.change.reset();
         self.last_depth_s = None;
+        self.cadence_s = None;
         self.last_full_s = None;
         self.near.clear();
         self.weak.clear();
         self.depth = None;
         self.jump = false;
         self.wants_depth = false;
+        self.wants_rerange = false;
+        self.reranged = false;
+        self.rerange_pass = false;
         self.late = None;
         self.last_t = None;
     }
@@ -682,5 +755,63 @@ mod tests {
             ids.push(result.detections.first().and_then(|d| d.track_id));
         }
         assert!(ids[..2].iter().all(Option::is_none) && ids[2].is_some() && ids[3] == ids[2], "{ids:?}");
+    }
+
+    /// A near car the detector misses on a depth frame asks for another depth pass as soon as
+    /// it is seen again, once per pass on the cadence, which the extra pass keeps; a car the
+    /// missed pass ranged keeps its reading then.
+    #[test]
+    fn a_near_track_missed_by_a_depth_pass_asks_for_another() {
+        let names: Vec<String> = ["person", "bicycle", "car"].iter().map(|s| s.to_string()).collect();
+        let pricing = CropPricing::new(InputShape::Dynamic { stride: 32 }, W, H, 640);
+        let (a, b) = (BBox::new(500.0, 150.0, 700.0, 280.0), BBox::new(100.0, 150.0, 300.0, 280.0));
+        let picture = RgbImage::new(W, H);
+        // Frames 0 to 20 at 10 fps; car `a` is missed on the frames in `missed`, car `b` is seen
+        // on all, ranged at 12 m but on frame 10 at 13.5 m. Returns the frames the depth net ran
+        // on and car b's distance on frame 10.
+        let run = |missed: &[usize]| {
+            let config = ScheduleConfig { rerange_missed: true, ..ScheduleConfig::default() };
+            let mut s = Scheduler::new(&config, &TrackerConfig::default());
+            let (mut depth_frames, mut b_on_10) = (Vec::new(), None);
+            for i in 0..21 {
+                let t = i as f64 * 0.1;
+                let depth = s.wants_depth(t, &picture, "test").unwrap();
+                if depth {
+                    depth_frames.push(i);
+                }
+                let detect = match s.plan_detect(t, &pricing, None) {
+                    DetectPlan::Full => DetectPass::Full,
+                    DetectPlan::Crops(_) => DetectPass::Roi,
+                    _ => DetectPass::None,
+                };
+                let mut car_b = RangedDetection::car(b, 0.9);
+                car_b.distance_raw_m = depth.then_some(if i == 10 { 13.5 } else { 12.0 });
+                let mut detections = vec![car_b];
+                if !missed.contains(&i) {
+                    let mut car_a = RangedDetection::car(a, 0.9);
+                    car_a.distance_raw_m = depth.then_some(12.0);
+                    detections.push(car_a);
+                }
+                let mut result = FrameResult::with_detections(W, H, t * 1e3, detections);
+                result.ran = Ran { depth, depth_frame: None, detect };
+                s.finish(&mut result, t, &Roi::full(W, H), &names, None, &picture);
+                if i == 10 {
+                    b_on_10 = result.detections[0].distance_m;
+                }
+            }
+            (depth_frames, b_on_10)
+        };
+        let (depth, b_on_10) = run(&[]);
+        assert_eq!(depth, vec![0, 8, 16]);
+        assert!(b_on_10.is_some_and(|z| (z - 12.0).abs() < 0.2), "{b_on_10:?}");
+        // Missed on frame 8 and seen on 9: a pass on 10 (the early gap after 8 allows it), and
+        // the cadence goes on from 8. Car b, ranged on 8, keeps to 12 m on 10.
+        let (depth, b_on_10) = run(&[8]);
+        assert_eq!(depth, vec![0, 8, 10, 16]);
+        assert!(b_on_10.is_some_and(|z| (z - 12.0).abs() < 0.2), "{b_on_10:?}");
+        // Missed again on 10: no second ask before the next pass on the cadence.
+        assert_eq!(run(&[8, 10]).0, vec![0, 8, 10, 16]);
+        // Seen only from 11 on: it still asks.
+        assert_eq!(run(&[8, 9, 10]).0, vec![0, 8, 12, 16]);
     }
 }

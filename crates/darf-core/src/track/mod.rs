@@ -438,6 +438,9 @@ pub struct TrackView {
     pub bbox: BBox,
     /// Frames in a row without a match.
     pub misses: u32,
+    /// When a depth map last ranged it (a whole box's distance or a cut one's), on the
+    /// tracker's clock, s; `None` before the first.
+    pub ranged_at_s: Option<f64>,
 }
 
 /// A track as one frame saw it ([`Tracker::sightings`]).
@@ -486,6 +489,9 @@ struct Track {
     misses: u32,
     /// Seconds since the last match.
     since_update: f64,
+    /// Seconds since a depth map last ranged the object (a whole box's distance or a cut
+    /// one's); `None` before the first.
+    since_measured: Option<f64>,
     /// The last detection's confidence.
     confidence: f32,
     /// The object's size constants `(Z_surface · h, Z_surface · w)` (metres × box pixels: the
@@ -597,6 +603,7 @@ impl Track {
             hits: 1,
             misses: 0,
             since_update: 0.0,
+            since_measured: det.distance_m.is_some_and(|z| z.is_finite() && z > 0.0).then_some(0.0),
             confidence: det.confidence,
             sizes: std::collections::VecDeque::with_capacity(SIZE_READINGS),
             offset_m: 0.0,
@@ -719,6 +726,7 @@ impl Track {
     /// reading where the track has whole boxes' distances, else provisional (ungated) like a
     /// size prior.
     fn take_cut(&mut self, z: f32, config: &TrackerConfig) {
+        self.since_measured = Some(0.0);
         let gate = if self.range_prior { 0.0 } else { config.range_gate_sigma };
         match &mut self.range {
             Some(range) => range.update(z, config.cut_sigma_rel, gate),
@@ -734,6 +742,7 @@ impl Track {
     /// filter's distance first gets back the error they shared.
     fn measure(&mut self, z: f32, sigma: f32, gate: f32, ago_s: f64, config: &TrackerConfig) {
         let shared = self.depth_share_rel(config);
+        self.since_measured = Some(ago_s.max(0.0));
         if let Some(range) = self.range.as_mut().filter(|_| self.carried_apart) {
             range.widen(shared);
         }
@@ -802,6 +811,9 @@ impl Track {
             self.range_prior = false;
         }
         self.since_update += dt;
+        if let Some(s) = &mut self.since_measured {
+            *s += dt;
+        }
     }
 
     /// Takes a matched detection; returns the distance the box's scale carried when the
@@ -862,6 +874,17 @@ impl Track {
             self.status = Status::Tracked;
         }
         scaled
+    }
+
+    /// When a depth map last ranged the object, the track's time being `now`.
+    fn ranged_at(&self, now: Option<f64>) -> Option<f64> {
+        Some(now? - self.since_measured?)
+    }
+
+    /// Whether a depth map ranged the object at `since_s` or after (within a millisecond: the
+    /// track's clock sums frame steps), the track's time being `now_s`.
+    fn ranged_since(&self, now_s: f64, since_s: f64) -> bool {
+        self.ranged_at(Some(now_s)).is_some_and(|at| at >= since_s - 1e-3)
     }
 
     fn miss(&mut self) {
@@ -941,13 +964,29 @@ pub struct Tracker {
     next_id: u64,
     next_key: u64,
     last_timestamp: Option<f64>,
+    /// The next frame's measured distances go only to tracks no depth map has ranged since
+    /// this time ([`Tracker::range_only_unranged_since`]).
+    unranged_since: Option<f64>,
 }
 
 impl Tracker {
     /// A tracker with no tracks. It takes the configuration as given: check it with
     /// [`TrackerConfig::validate`] first.
     pub fn new(config: TrackerConfig) -> Self {
-        Tracker { config, tracks: Vec::new(), next_id: 1, next_key: 1, last_timestamp: None }
+        Tracker { config, tracks: Vec::new(), next_id: 1, next_key: 1, last_timestamp: None, unranged_since: None }
+    }
+
+    /// On the next frame only, a track that a depth map ranged at `since_s` or after keeps
+    /// to what it had and takes the box's scale instead of the frame's measured distance: a
+    /// re-ranging pass is for the tracks the pass at `since_s` missed.
+    pub(crate) fn range_only_unranged_since(&mut self, since_s: f64) {
+        self.unranged_since = Some(since_s);
+    }
+
+    /// Whether a depth map ranged the track `sighting` saw at `since_s` or after.
+    pub(crate) fn ranged_since(&self, sighting: &TrackSighting, since_s: f64) -> bool {
+        let now = self.last_timestamp.unwrap_or(f64::NAN);
+        self.tracks.iter().any(|t| t.key == sighting.key && t.ranged_since(now, since_s))
     }
 
     pub fn config(&self) -> &TrackerConfig {
@@ -976,6 +1015,7 @@ impl Tracker {
         frame: Option<&RgbImage>,
     ) -> (Vec<Option<TrackInfo>>, Vec<CoastingTrack>) {
         let dt = self.step(timestamp_s);
+        let unranged_since = self.unranged_since.take();
         let Tracker { config, tracks, next_id, next_key, .. } = self;
         for track in tracks.iter_mut() {
             track.predict(dt, config);
@@ -1038,9 +1078,15 @@ impl Tracker {
 
         let mut scaled: Vec<Option<f32>> = vec![None; detections.len()];
         for (d, t) in det_track.iter().enumerate() {
-            if let Some(t) = *t {
-                scaled[d] = tracks[t].hit(&detections[d], config, frame);
-            }
+            let Some(t) = *t else { continue };
+            // On a re-ranging pass, a track ranged since keeps its one reading per interval.
+            let keeps_reading = unranged_since.is_some_and(|since| tracks[t].ranged_since(timestamp_s, since));
+            let det = &detections[d];
+            scaled[d] = if keeps_reading && det.distance_m.is_some() {
+                tracks[t].hit(&TrackInput { distance_m: None, ..*det }, config, frame)
+            } else {
+                tracks[t].hit(det, config, frame)
+            };
         }
         for (t, track) in tracks.iter_mut().enumerate().filter(|(t, _)| !track_hit[*t]) {
             if searched(&predicted[t]) {
@@ -1239,6 +1285,7 @@ impl Tracker {
     pub fn reset(&mut self) {
         self.tracks.clear();
         self.last_timestamp = None;
+        self.unranged_since = None;
     }
 
     /// Confirmed tracks currently alive (for drawing predicted boxes, debugging).
@@ -1248,6 +1295,7 @@ impl Tracker {
             class_id: t.class_id,
             bbox: t.kf.bbox(),
             misses: t.misses,
+            ranged_at_s: t.ranged_at(self.last_timestamp),
         })
     }
 
