@@ -654,12 +654,7 @@ impl Scheduler {
     /// ranges only such tracks (the others keep their one reading per interval).
     fn missed_by_depth(&self, result: &FrameResult) -> bool {
         let Some(cadence) = self.cadence_s else { return false };
-        let missed: Vec<u64> = self
-            .tracker
-            .tracks()
-            .filter(|v| v.ranged_at_s.is_some_and(|at| at < cadence - CADENCE_SLACK_MS / 1e3))
-            .map(|v| v.track_id)
-            .collect();
+        let missed = self.tracker.unranged_since(cadence);
         result.detections.iter().any(|d| {
             !d.predicted
                 && d.track_id.is_some_and(|id| missed.contains(&id))

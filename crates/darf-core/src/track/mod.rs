@@ -438,9 +438,6 @@ pub struct TrackView {
     pub bbox: BBox,
     /// Frames in a row without a match.
     pub misses: u32,
-    /// When a depth map last ranged it (a whole box's distance or a cut one's), on the
-    /// tracker's clock, s; `None` before the first.
-    pub ranged_at_s: Option<f64>,
 }
 
 /// A track as one frame saw it ([`Tracker::sightings`]).
@@ -876,15 +873,10 @@ impl Track {
         scaled
     }
 
-    /// When a depth map last ranged the object, the track's time being `now`.
-    fn ranged_at(&self, now: Option<f64>) -> Option<f64> {
-        Some(now? - self.since_measured?)
-    }
-
     /// Whether a depth map ranged the object at `since_s` or after (within a millisecond: the
     /// track's clock sums frame steps), the track's time being `now_s`.
     fn ranged_since(&self, now_s: f64, since_s: f64) -> bool {
-        self.ranged_at(Some(now_s)).is_some_and(|at| at >= since_s - 1e-3)
+        self.since_measured.is_some_and(|ago| now_s - ago >= since_s - 1e-3)
     }
 
     fn miss(&mut self) {
@@ -987,6 +979,16 @@ impl Tracker {
     pub(crate) fn ranged_since(&self, sighting: &TrackSighting, since_s: f64) -> bool {
         let now = self.last_timestamp.unwrap_or(f64::NAN);
         self.tracks.iter().any(|t| t.key == sighting.key && t.ranged_since(now, since_s))
+    }
+
+    /// The ids of the confirmed tracks a depth map ranged once, but not at `since_s` or after.
+    pub(crate) fn unranged_since(&self, since_s: f64) -> Vec<u64> {
+        let now = self.last_timestamp.unwrap_or(f64::NAN);
+        self.tracks
+            .iter()
+            .filter(|t| t.status != Status::Tentative && t.since_measured.is_some() && !t.ranged_since(now, since_s))
+            .map(|t| t.id)
+            .collect()
     }
 
     pub fn config(&self) -> &TrackerConfig {
@@ -1295,7 +1297,6 @@ impl Tracker {
             class_id: t.class_id,
             bbox: t.kf.bbox(),
             misses: t.misses,
-            ranged_at_s: t.ranged_at(self.last_timestamp),
         })
     }
 
