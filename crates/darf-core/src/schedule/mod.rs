@@ -14,8 +14,10 @@
 //!   `K` the object's size constant from its measured distances) through the range filter, or
 //!   by its class's size ([`crate::ranging::size`]) until one is measured, so every frame still
 //!   has distances, closing speeds and times to collision.
-//! - **Full-frame detection** every `keyframe_interval_ms`, on the first frame and when the
-//!   picture jumps ([`ChangeDetector`]).
+//! - **Full-frame detection** every `keyframe_interval_ms`, on the first frame, when the
+//!   picture jumps ([`ChangeDetector`]) and with every depth pass on the cadence, whose map
+//!   then ranges the objects that crops leave out (an early pass moves the depth cadence; the
+//!   keyframes follow it from the next pass on).
 //! - **Between keyframes, detection only where it matters**: crops around the predicted boxes of
 //!   tracks that are near (within `watch_range_m`; without a distance, by their size's near
 //!   bound, or near where that is unknown) or closing with a time to collision under
@@ -111,7 +113,8 @@ pub struct ScheduleConfig {
     /// An early depth pass (a jump, a new object without distance, a near track the last
     /// pass missed) comes at least this long after the last, ms.
     pub early_depth_gap_ms: f64,
-    /// The detector looks at the whole frame at least this often, ms.
+    /// The detector looks at the whole frame at least this often, ms, and with each depth pass
+    /// on the cadence.
     pub keyframe_interval_ms: f64,
     /// Tracks nearer than this are looked for on every frame, m.
     pub watch_range_m: f32,
@@ -305,6 +308,8 @@ pub struct Scheduler {
     reranged: bool,
     /// This frame's depth pass is a re-ranging one.
     rerange_pass: bool,
+    /// This frame's depth pass is on the cadence: the full-frame detector runs with it.
+    cadence_pass: bool,
     /// A depth pass computing beside the frames ([`depth_sent`](Self::depth_sent)).
     late: Option<LateDepth>,
     /// The time of the last frame finished, s.
@@ -362,6 +367,7 @@ impl Scheduler {
             wants_rerange: false,
             reranged: false,
             rerange_pass: false,
+            cadence_pass: false,
             late: None,
             last_t: None,
             counts: ScheduleCounts::default(),
@@ -406,6 +412,7 @@ impl Scheduler {
             ScheduleMode::Interval => false,
             ScheduleMode::Adaptive => {
                 self.rerange_pass = false;
+                self.cadence_pass = false;
                 self.jump = self.change.update(frame).1;
                 self.counts.jumps += u64::from(self.jump);
                 if let Some(late) = &mut self.late {
@@ -423,6 +430,7 @@ impl Scheduler {
                 }
                 // A re-ranging pass keeps the cadence: the tracks it ranges missed their pass.
                 self.rerange_pass = self.wants_rerange && gap && !due && !early;
+                self.cadence_pass = due;
                 due || early || self.rerange_pass
             }
         };
@@ -507,7 +515,10 @@ impl Scheduler {
         match self.config.mode {
             ScheduleMode::EveryFrame => return DetectPlan::Darf,
             ScheduleMode::Interval => return if keyframe_due { DetectPlan::Full } else { DetectPlan::None },
-            ScheduleMode::Adaptive if keyframe_due || self.jump => return DetectPlan::Full,
+            // A depth pass on the cadence ranges every object, the far ones too, which crops
+            // leave out. An early pass moves the depth cadence off the keyframes'; the next
+            // pass on it brings the two back together.
+            ScheduleMode::Adaptive if keyframe_due || self.jump || self.cadence_pass => return DetectPlan::Full,
             ScheduleMode::Adaptive => {}
         }
         let c = &self.config;
@@ -688,6 +699,7 @@ impl Scheduler {
         self.wants_rerange = false;
         self.reranged = false;
         self.rerange_pass = false;
+        self.cadence_pass = false;
         self.late = None;
         self.last_t = None;
     }
@@ -750,6 +762,38 @@ mod tests {
             ids.push(result.detections.first().and_then(|d| d.track_id));
         }
         assert!(ids[..2].iter().all(Option::is_none) && ids[2].is_some() && ids[3] == ids[2], "{ids:?}");
+    }
+
+    /// A depth pass on the cadence comes with a full-frame pass, so that it ranges the objects
+    /// that crops leave out; after an early pass moved the depth cadence, the keyframes follow.
+    #[test]
+    fn a_depth_pass_on_the_cadence_detects_the_whole_frame() {
+        let names: Vec<String> = ["person", "bicycle", "car"].iter().map(|s| s.to_string()).collect();
+        let pricing = CropPricing::new(InputShape::Dynamic { stride: 32 }, W, H, 640);
+        let car = BBox::new(500.0, 150.0, 700.0, 280.0);
+        let picture = RgbImage::new(W, H);
+        let mut s = Scheduler::new(&ScheduleConfig::default(), &TrackerConfig::default());
+        let (mut depth_frames, mut full_frames) = (Vec::new(), Vec::new());
+        for i in 0..26 {
+            let t = i as f64 * 0.1;
+            let depth = s.wants_depth(t, &picture, "test").unwrap();
+            let detect = match s.plan_detect(t, &pricing, None) {
+                DetectPlan::Full => DetectPass::Full,
+                DetectPlan::Crops(_) => DetectPass::Roi,
+                _ => DetectPass::None,
+            };
+            depth_frames.extend(depth.then_some(i));
+            full_frames.extend((detect == DetectPass::Full).then_some(i));
+            // The first depth map gives the car no distance: once confirmed (frame 2) it asks
+            // for an early pass, which ranges it on frame 3.
+            let mut det = RangedDetection::car(car, 0.9);
+            det.distance_raw_m = (depth && i > 0).then_some(12.0);
+            let mut result = FrameResult::with_detections(W, H, t * 1e3, vec![det]);
+            result.ran = Ran { depth, depth_frame: None, detect };
+            s.finish(&mut result, t, &Roi::full(W, H), &names, None, &picture);
+        }
+        assert_eq!(depth_frames, vec![0, 3, 11, 19]);
+        assert_eq!(full_frames, vec![0, 8, 11, 19], "keyframes every 800 ms, and on each depth pass on the cadence");
     }
 
     /// A near car the detector misses on a depth frame asks for another depth pass as soon as
