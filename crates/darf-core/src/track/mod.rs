@@ -695,12 +695,17 @@ impl Track {
     /// for a young track, whose constant rests on one or two boxes.
     fn constant_sigma_rel(&self, config: &TrackerConfig) -> f32 {
         let one = if config.carry_bias { config.range_sigma_rel.hypot(config.scale_sigma_rel) } else { config.range_sigma_rel };
-        one / (self.sizes.len().max(1) as f32).sqrt()
+        self.behind_median(one)
     }
 
     /// The measured distances' share of the size constant's error.
     fn depth_share_rel(&self, config: &TrackerConfig) -> f32 {
-        config.range_sigma_rel / (self.sizes.len().max(1) as f32).sqrt()
+        self.behind_median(config.range_sigma_rel)
+    }
+
+    /// One reading's relative sigma `one`, shrunk by the readings behind the size constant.
+    fn behind_median(&self, one: f32) -> f32 {
+        one / (self.sizes.len().max(1) as f32).sqrt()
     }
 
     /// Ranges the track by the detection's class size while it has no measured distance.
