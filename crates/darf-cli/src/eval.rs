@@ -10,7 +10,8 @@ use anyhow::{bail, ensure, Context, Result};
 use darf_core::ranging::camera::Camera;
 use darf_core::eval::{evaluate_kitti, track_frames, EvalOptions};
 use darf_core::eval::kitti::{read_track_labels, Dataset};
-use darf_core::eval::mot::{evaluate_tracking, paired, TrackingEvalOptions};
+use darf_core::eval::gap::{gap_interval, GapInterval};
+use darf_core::eval::mot::{evaluate_tracking, paired, PairedScores, TrackingEvalOptions, GAP_LEVEL};
 use darf_core::Pipeline;
 
 use darf_core::args::ModelArgs;
@@ -209,6 +210,10 @@ struct OffsetsReport {
     starts: Vec<u64>,
     /// Each score's mean, least and most over the runs (where every run has it).
     summary: std::collections::BTreeMap<&'static str, Spread>,
+    /// With `--compare`: the mean paired smoothed distance gap and its interval, the labelled
+    /// objects resampled for all runs at once.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    paired_gap: Option<GapInterval>,
     runs: Vec<TrackingCostReport>,
 }
 
@@ -255,7 +260,9 @@ impl OffsetsReport {
                 })
             })
             .collect();
-        OffsetsReport { starts, summary, runs }
+        let paired: Vec<&PairedScores> = runs.iter().filter_map(|r| Some(&r.compare.as_ref()?.paired)).collect();
+        let paired_gap = if paired.len() == runs.len() { gap_interval(&paired, GAP_LEVEL) } else { None };
+        OffsetsReport { starts, summary, paired_gap, runs }
     }
 
     fn table(&self) -> String {
@@ -267,8 +274,16 @@ impl OffsetsReport {
         for (name, s) in &self.summary {
             out.push_str(&format!("  {name:50} {:.4} ({:.4} – {:.4})\n", s.mean, s.min, s.max));
         }
+        if let Some(g) = &self.paired_gap {
+            out.push_str(&format!("  paired smoothed distance gap {}\n", gap_text(g)));
+        }
         out
     }
+}
+
+/// A gap and its interval in points: `+0.56 points (90 % interval −0.41 to +1.18 over 11 labelled objects)`.
+fn gap_text(g: &GapInterval) -> String {
+    format!("{:+.2} points ({:.0} % interval {:+.2} to {:+.2} over {} labelled object{})", g.gap * 100.0, g.level * 100.0, g.low * 100.0, g.high * 100.0, g.objects, if g.objects == 1 { "" } else { "s" })
 }
 
 /// One run of the configured pipeline over the sequence from frame `start`, scored, after up to
@@ -360,7 +375,7 @@ fn score_sequence(
 #[derive(Debug, serde::Serialize)]
 struct Comparison {
     /// `[this run, the compared one]` on the labelled objects both matched.
-    paired: darf_core::eval::mot::PairedScores,
+    paired: PairedScores,
     report: TrackingCostReport,
 }
 
@@ -438,6 +453,9 @@ impl TrackingCostReport {
                 mps(p.closing_speed_mae_mps[0]),
                 mps(p.closing_speed_mae_mps[1]),
             ));
+            if let Some(g) = &p.gap {
+                out.push_str(&format!("  gap {}\n", gap_text(g)));
+            }
             // The objects that hold most of the gap, where this run does worse.
             for o in p.by_object.iter().filter(|o| o.excess > 0.0).take(3) {
                 out.push_str(&format!(

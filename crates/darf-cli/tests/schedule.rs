@@ -239,6 +239,12 @@ fn eval_and_bench_report_the_cost_ratio() {
     let of = |o: &Value, key: &str| o[key].as_f64().unwrap_or_else(|| panic!("{key} is not a number in {o}"));
     assert_eq!(objects.iter().map(|o| of(o, "n_distance_samples")).sum::<f64>(), n as f64, "{paired}");
     assert!(objects.len() >= 2 && objects.windows(2).all(|w| of(&w[0], "excess") >= of(&w[1], "excess")), "{paired}");
+    // The gap between the two, and its interval with those objects resampled.
+    let gap = &paired["gap"];
+    let sides: Vec<f64> = paired["distance_abs_rel_median_smoothed"].as_array().unwrap().iter().filter_map(Value::as_f64).collect();
+    assert!((of(gap, "gap") - (sides[0] - sides[1])).abs() < 1e-9, "{paired}");
+    assert!(of(gap, "low") <= of(gap, "high") && of(gap, "level") == 0.9, "{gap}");
+    assert_eq!(of(gap, "objects") as usize, objects.len(), "{paired}");
 
     let video = shared().join("data/video/test_video.mp4");
     let out = darf_sub(&["bench"], &[video.to_str().unwrap(), "--runs", "1", "--max-frames", "20", "--json"]);

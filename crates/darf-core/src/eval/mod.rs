@@ -11,6 +11,7 @@ use std::time::Instant;
 use image::RgbImage;
 use serde::{Deserialize, Serialize};
 
+pub mod gap;
 pub mod kitti;
 pub mod mot;
 

@@ -41,6 +41,7 @@ use crate::geometry::BBox;
 use super::kitti::{kitti_classes_for, TrackLabel};
 use crate::output::FrameResult;
 use crate::stats::median;
+use super::gap::{gap_interval, GapInterval};
 use crate::track::assign::assign_weights as assign;
 
 /// One tracked object of one frame, as the tracker reports it.
@@ -200,7 +201,42 @@ pub struct PairedScores {
     /// most worse than the other first: which object a schedule loses its distances on.
     #[serde(default)]
     pub by_object: Vec<PairedObject>,
+    /// The gap between the two runs' smoothed distance errors and its 90 % interval over the
+    /// labelled objects ([`super::gap`]): how much of it these few objects can tell.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub gap: Option<GapInterval>,
+    /// `(this run, the other)`'s smoothed `|d − Z| / Z` on each frame both ranged, by labelled
+    /// object, for intervals over several runs ([`super::gap::gap_interval`]).
+    #[serde(skip)]
+    pub smoothed_by_object: BTreeMap<i64, Vec<(f64, f64)>>,
 }
+
+impl PairedScores {
+    /// Paired scores of the smoothed distance alone, from `(labelled track id, this run's
+    /// error, the other's)` per frame: for intervals over runs scored elsewhere.
+    pub fn from_smoothed(samples: impl IntoIterator<Item = (i64, f64, f64)>) -> Self {
+        let mut smoothed_by_object: BTreeMap<i64, Vec<(f64, f64)>> = BTreeMap::new();
+        for (id, a, b) in samples {
+            smoothed_by_object.entry(id).or_default().push((a, b));
+        }
+        let all = |pick: fn(&(f64, f64)) -> f64| median(smoothed_by_object.values().flatten().map(pick).collect());
+        let mut p = PairedScores {
+            n_distance_samples: smoothed_by_object.values().map(Vec::len).sum(),
+            distance_abs_rel_median_raw: [None, None],
+            distance_abs_rel_median_smoothed: [all(|s| s.0), all(|s| s.1)],
+            n_speed_samples: 0,
+            closing_speed_mae_mps: [None, None],
+            by_object: Vec::new(),
+            gap: None,
+            smoothed_by_object,
+        };
+        p.gap = gap_interval(&[&p], GAP_LEVEL);
+        p
+    }
+}
+
+/// The level of [`PairedScores::gap`]'s interval.
+pub const GAP_LEVEL: f64 = 0.9;
 
 /// One labelled object's smoothed distance errors in two runs, on the frames both matched it.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -229,8 +265,8 @@ pub fn paired(a: &TrackingReport, b: &TrackingReport) -> PairedScores {
         objects.entry(*track_id).or_default().push((da.1, db.1));
     }
     let mut by_object: Vec<PairedObject> = objects
-        .into_iter()
-        .map(|(track_id, d)| PairedObject {
+        .iter()
+        .map(|(&track_id, d)| PairedObject {
             track_id,
             n_distance_samples: d.len(),
             distance_abs_rel_median_smoothed: [median(d.iter().map(|d| d.0).collect()), median(d.iter().map(|d| d.1).collect())],
@@ -238,14 +274,18 @@ pub fn paired(a: &TrackingReport, b: &TrackingReport) -> PairedScores {
         })
         .collect();
     by_object.sort_by(|a, b| b.excess.total_cmp(&a.excess));
-    PairedScores {
+    let mut scores = PairedScores {
         n_distance_samples: both_d.len(),
         distance_abs_rel_median_raw: [median(both_d.iter().map(|d| d.1 .0).collect()), median(both_d.iter().map(|d| d.2 .0).collect())],
         distance_abs_rel_median_smoothed: [median(both_d.iter().map(|d| d.1 .1).collect()), median(both_d.iter().map(|d| d.2 .1).collect())],
         n_speed_samples: both_v.len(),
         closing_speed_mae_mps: [median(both_v.iter().map(|v| v.0).collect()), median(both_v.iter().map(|v| v.1).collect())],
         by_object,
-    }
+        gap: None,
+        smoothed_by_object: objects,
+    };
+    scores.gap = gap_interval(&[&scores], GAP_LEVEL);
+    scores
 }
 
 /// Whether a prediction of detector class `detector` may match a label of KITTI class `kitti`.
