@@ -281,7 +281,7 @@ impl OffsetsReport {
     }
 }
 
-/// A gap and its interval in points: `+0.56 points (90 % interval −0.41 to +1.18 over 11 labelled objects)`.
+/// A gap and its interval in points: `+0.56 points (90 % interval -0.58 to +1.20 over 11 labelled objects)`.
 fn gap_text(g: &GapInterval) -> String {
     format!("{:+.2} points ({:.0} % interval {:+.2} to {:+.2} over {} labelled object{})", g.gap * 100.0, g.level * 100.0, g.low * 100.0, g.high * 100.0, g.objects, if g.objects == 1 { "" } else { "s" })
 }
