@@ -65,6 +65,9 @@ pub fn gap_interval(runs: &[&PairedScores], level: f64) -> Option<GapInterval> {
         })
         .collect();
     gaps.sort_by(f64::total_cmp);
+    if gaps.is_empty() {
+        return None;
+    }
     let at = |q: f64| gaps[((q * (gaps.len() - 1) as f64).round() as usize).min(gaps.len() - 1)];
     Some(GapInterval { gap, level, low: at(0.5 - level / 2.0), high: at(0.5 + level / 2.0), objects: objects.len() })
 }

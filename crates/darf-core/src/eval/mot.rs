@@ -212,21 +212,35 @@ pub struct PairedScores {
 }
 
 impl PairedScores {
-    /// Paired scores of the smoothed distance alone, from `(labelled track id, this run's
-    /// error, the other's)` per frame: for intervals over runs scored elsewhere.
+    /// Paired scores of the smoothed distance alone (its medians, by object and the gap), from
+    /// `(labelled track id, this run's error, the other's)` per frame: what [`paired`] starts
+    /// from, and for intervals over runs scored elsewhere.
     pub fn from_smoothed(samples: impl IntoIterator<Item = (i64, f64, f64)>) -> Self {
         let mut smoothed_by_object: BTreeMap<i64, Vec<(f64, f64)>> = BTreeMap::new();
         for (id, a, b) in samples {
             smoothed_by_object.entry(id).or_default().push((a, b));
         }
-        let all = |pick: fn(&(f64, f64)) -> f64| median(smoothed_by_object.values().flatten().map(pick).collect());
+        let medians = |d: &mut dyn Iterator<Item = &(f64, f64)>| {
+            let (a, b): (Vec<f64>, Vec<f64>) = d.copied().unzip();
+            [median(a), median(b)]
+        };
+        let mut by_object: Vec<PairedObject> = smoothed_by_object
+            .iter()
+            .map(|(&track_id, d)| PairedObject {
+                track_id,
+                n_distance_samples: d.len(),
+                distance_abs_rel_median_smoothed: medians(&mut d.iter()),
+                excess: d.iter().map(|d| d.0 - d.1).sum(),
+            })
+            .collect();
+        by_object.sort_by(|a, b| b.excess.total_cmp(&a.excess));
         let mut p = PairedScores {
             n_distance_samples: smoothed_by_object.values().map(Vec::len).sum(),
             distance_abs_rel_median_raw: [None, None],
-            distance_abs_rel_median_smoothed: [all(|s| s.0), all(|s| s.1)],
+            distance_abs_rel_median_smoothed: medians(&mut smoothed_by_object.values().flatten()),
             n_speed_samples: 0,
             closing_speed_mae_mps: [None, None],
-            by_object: Vec::new(),
+            by_object,
             gap: None,
             smoothed_by_object,
         };
@@ -260,32 +274,12 @@ pub fn paired(a: &TrackingReport, b: &TrackingReport) -> PairedScores {
     let both_d: Vec<(i64, Errors, Errors)> =
         a.samples.distance_rel.iter().filter_map(|(k, da)| Some((k.1, *da, *distances.get(k)?))).collect();
     let both_v: Vec<(f64, f64)> = a.samples.speed_err.iter().filter_map(|(k, va)| Some((*va, *speeds.get(k)?))).collect();
-    let mut objects: BTreeMap<i64, Vec<(f64, f64)>> = BTreeMap::new();
-    for (track_id, da, db) in &both_d {
-        objects.entry(*track_id).or_default().push((da.1, db.1));
-    }
-    let mut by_object: Vec<PairedObject> = objects
-        .iter()
-        .map(|(&track_id, d)| PairedObject {
-            track_id,
-            n_distance_samples: d.len(),
-            distance_abs_rel_median_smoothed: [median(d.iter().map(|d| d.0).collect()), median(d.iter().map(|d| d.1).collect())],
-            excess: d.iter().map(|d| d.0 - d.1).sum(),
-        })
-        .collect();
-    by_object.sort_by(|a, b| b.excess.total_cmp(&a.excess));
-    let mut scores = PairedScores {
-        n_distance_samples: both_d.len(),
+    PairedScores {
         distance_abs_rel_median_raw: [median(both_d.iter().map(|d| d.1 .0).collect()), median(both_d.iter().map(|d| d.2 .0).collect())],
-        distance_abs_rel_median_smoothed: [median(both_d.iter().map(|d| d.1 .1).collect()), median(both_d.iter().map(|d| d.2 .1).collect())],
         n_speed_samples: both_v.len(),
         closing_speed_mae_mps: [median(both_v.iter().map(|v| v.0).collect()), median(both_v.iter().map(|v| v.1).collect())],
-        by_object,
-        gap: None,
-        smoothed_by_object: objects,
-    };
-    scores.gap = gap_interval(&[&scores], GAP_LEVEL);
-    scores
+        ..PairedScores::from_smoothed(both_d.iter().map(|(id, da, db)| (*id, da.1, db.1)))
+    }
 }
 
 /// Whether a prediction of detector class `detector` may match a label of KITTI class `kitti`.
