@@ -162,9 +162,10 @@ pub struct TrackerConfig {
     /// each as an independent reading; the size constant's sigma then counts each reading's box
     /// too. Measured with `eval kitti-tracking --offsets 0,1,2,3,4,5,6 --compare every-frame`
     /// on KITTI 0000 (frames 77–153, 40–119, 0–76, whole, through a 1.33× lens, played
-    /// backward), the paired smoothed distance errors went from 4.08, 4.52, 3.73, 3.74, 4.21 and
-    /// 5.27 % to 3.95, 4.68, 3.69, 3.43, 3.93 and 4.91 %, but near recall through the lens fell
-    /// from 97.7 to 96.9 % of every frame's, so it is off by default.
+    /// backward), the paired smoothed distance errors went from 4.04, 5.11, 3.61, 3.49, 4.04 and
+    /// 4.50 % without it to 3.91, 4.86, 4.03, 3.55, 3.62 and 4.49 %, with near recall at least
+    /// 99.9 % of every frame's on each (see the README's "The carry's shared error, on by
+    /// default").
     pub carry_bias: bool,
     /// Sigma of the camera's pitch about its mean over a carry (up to a keyframe interval),
     /// degrees: it moves the horizon, and so the distance a box's ground contact carries.
@@ -200,7 +201,7 @@ impl Default for TrackerConfig {
             align_scale: true,
             align_sigma_rel: 0.018,
             align_sigma_rel_per_s: 0.03,
-            carry_bias: false,
+            carry_bias: true,
             pitch_sigma_deg: 0.2,
             min_closing_speed_mps: 0.1,
             min_expansion_rate: 0.01,
@@ -1594,7 +1595,11 @@ mod tests {
             }
             if k >= 4 {
                 let d = info.and_then(|i| i.distance_m).expect("the late distance, carried");
-                assert!((d / z_at(k) - 1.0).abs() < 0.02, "frame {k}: {d} vs {}", z_at(k));
+                // The carried distances share the one reading's error (`carry_bias`): they say
+                // how the distance changes, and the filter's rate, unknown from one reading,
+                // comes in over the frames after.
+                let tolerance = if k < 8 { 0.03 } else { 0.01 };
+                assert!((d / z_at(k) - 1.0).abs() < tolerance, "frame {k}: {d} vs {}", z_at(k));
             }
         }
         // A track that died meanwhile is skipped.
