@@ -25,7 +25,8 @@
 //!   `min_crop_scale`) that keeps its object `crop_object_px` tall (two crops merge where one
 //!   run over their union, at the larger scale, costs less than two); and of tentative tracks
 //!   wherever they are, at full scale, for the `min_hits` frames that confirm them (a far object
-//!   is then already confirmed when it comes near);
+//!   is then already confirmed when it comes near; with `follow_weak_tentatives`, a weak
+//!   detection in a crop keeps such a track rather than dropping it);
 //!   and the near components of the latest depth map (DARF's region, the thesis's method) that
 //!   no track explains, nearest first, up to `unexplained_max_share` of the frame; on the frame
 //!   after a full-frame pass, its near detections too weak to start a track (scoring between
@@ -156,6 +157,12 @@ pub struct ScheduleConfig {
     /// track's carry. Off by default: on KITTI 0000 it made distances better on five of six
     /// drives but kept fewer near objects on four (see the README).
     pub rerange_missed: bool,
+    /// On a frame that looked only at crops, a tentative track that only a weak detection
+    /// (under the tracker's `high_confidence`) matches follows it instead of being dropped: a
+    /// crop's edge weakens detections the whole frame scores high, and a dropped track waits
+    /// for the next keyframe to start over. On KITTI 0000 starts 47–53 this took near recall
+    /// from 95.5 to 99.0 % of every frame's (see the README).
+    pub follow_weak_tentatives: bool,
     /// The depth net runs on its own thread beside the frames ([`crate::stream`]), so that a
     /// pass does not hold up the frames behind it; its map comes in a frame or so later, which
     /// on KITTI 0000 costs 0.6 points of distance error (see the README).
@@ -181,6 +188,7 @@ impl Default for ScheduleConfig {
             jump_ratio: 8.0,
             jump_floor: 6.0,
             rerange_missed: false,
+            follow_weak_tentatives: true,
             depth_async: false,
         }
     }
@@ -615,6 +623,9 @@ impl Scheduler {
         let full = ran.detect == DetectPass::Full || self.config.mode == ScheduleMode::EveryFrame;
         if let Some(since) = self.cadence_s.filter(|_| self.rerange_pass && ran.depth && ran.depth_frame.is_none()) {
             self.tracker.range_only_unranged_since(since);
+        }
+        if self.config.follow_weak_tentatives && ran.detect == DetectPass::Roi && self.config.mode == ScheduleMode::Adaptive {
+            self.tracker.next_frame_in_crops();
         }
         self.tracker.track_result_searched(
             result,

@@ -460,7 +460,9 @@ pub struct TrackSighting {
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum Status {
-    /// Not yet `min_hits` frames in a row: no id, not reported, dropped at its first miss.
+    /// Not yet `min_hits` frames in a row: no id, not reported, dropped at its first miss (on a
+    /// frame that looked only at crops, a weak detection on it is no miss:
+    /// [`Tracker::next_frame_in_crops`]).
     Tentative,
     /// Confirmed and matched last frame.
     Tracked,
@@ -885,6 +887,14 @@ impl Track {
         self.since_measured.is_some_and(|ago| now_s - ago >= since_s - 1e-3)
     }
 
+    /// A weak detection's box on a frame that looked only at crops, for a tentative track: a
+    /// crop's edge can weaken a detection that the whole frame would score high.
+    fn follow(&mut self, b: &BBox) {
+        self.kf.update(b);
+        self.since_update = 0.0;
+        self.coasting = false;
+    }
+
     fn miss(&mut self) {
         self.coasting = false;
         self.hits = 0;
@@ -965,13 +975,15 @@ pub struct Tracker {
     /// The next frame's measured distances go only to tracks no depth map has ranged since
     /// this time ([`Tracker::range_only_unranged_since`]).
     unranged_since: Option<f64>,
+    /// The next frame's detector looked only at crops ([`Tracker::next_frame_in_crops`]).
+    in_crops: bool,
 }
 
 impl Tracker {
     /// A tracker with no tracks. It takes the configuration as given: check it with
     /// [`TrackerConfig::validate`] first.
     pub fn new(config: TrackerConfig) -> Self {
-        Tracker { config, tracks: Vec::new(), next_id: 1, next_key: 1, last_timestamp: None, unranged_since: None }
+        Tracker { config, tracks: Vec::new(), next_id: 1, next_key: 1, last_timestamp: None, unranged_since: None, in_crops: false }
     }
 
     /// On the next frame only, a track that a depth map ranged at `since_s` or after keeps
@@ -979,6 +991,12 @@ impl Tracker {
     /// re-ranging pass is for the tracks the pass at `since_s` missed.
     pub(crate) fn range_only_unranged_since(&mut self, since_s: f64) {
         self.unranged_since = Some(since_s);
+    }
+
+    /// On the next frame only, the detector looked only at crops: a tentative track there that
+    /// only a weak detection matches follows it, neither hit nor missed.
+    pub(crate) fn next_frame_in_crops(&mut self) {
+        self.in_crops = true;
     }
 
     /// Whether a depth map ranged the track `sighting` saw at `since_s` or after.
@@ -1024,6 +1042,7 @@ impl Tracker {
     ) -> (Vec<Option<TrackInfo>>, Vec<CoastingTrack>) {
         let dt = self.step(timestamp_s);
         let unranged_since = self.unranged_since.take();
+        let in_crops = std::mem::take(&mut self.in_crops);
         let Tracker { config, tracks, next_id, next_key, .. } = self;
         for track in tracks.iter_mut() {
             track.predict(dt, config);
@@ -1083,6 +1102,16 @@ impl Tracker {
             det_track[d] = Some(t);
             track_hit[t] = true;
         }
+        let mut followed = vec![false; tracks.len()];
+        if in_crops {
+            let tentative_left: Vec<usize> = tentative.iter().copied().filter(|&t| !track_hit[t]).collect();
+            for (t, d) in associate(&tentative_left, &low, config.low_match_iou) {
+                if det_track[d].is_none() {
+                    tracks[t].follow(&detections[d].bbox);
+                    followed[t] = true;
+                }
+            }
+        }
 
         let mut scaled: Vec<Option<f32>> = vec![None; detections.len()];
         for (d, t) in det_track.iter().enumerate() {
@@ -1096,7 +1125,7 @@ impl Tracker {
                 tracks[t].hit(det, config, frame)
             };
         }
-        for (t, track) in tracks.iter_mut().enumerate().filter(|(t, _)| !track_hit[*t]) {
+        for (t, track) in tracks.iter_mut().enumerate().filter(|(t, _)| !track_hit[*t] && !followed[*t]) {
             if searched(&predicted[t]) {
                 track.miss();
             } else {
@@ -1847,6 +1876,28 @@ mod tests {
         // min_hits 1 reports at once.
         let mut tracker = Tracker::new(TrackerConfig { min_hits: 1, ..TrackerConfig::default() });
         assert_eq!(tracker.update(0.0, &[det])[0].map(|i| i.track_id), Some(1));
+    }
+
+    #[test]
+    fn a_weak_detection_in_a_crop_keeps_a_tentative_track() {
+        // Seen at 0.9, then at 0.45 (a crop's edge weakens it), then at 0.9 twice: on frames
+        // that looked only at crops the weak one is no miss, and the track is confirmed on the
+        // third strong hit; on whole frames it is dropped there and starts over.
+        let conf = [0.9, 0.45, 0.9, 0.9];
+        let run = |in_crops: bool| {
+            let mut tracker = Tracker::new(TrackerConfig::default());
+            let mut reported = Vec::new();
+            for (k, c) in conf.into_iter().enumerate() {
+                if in_crops {
+                    tracker.next_frame_in_crops();
+                }
+                let out = tracker.update(k as f64 / FPS, &[car(300.0 + 8.0 * k as f32, 300.0, 60.0, c, None)]);
+                reported.push(out[0].is_some());
+            }
+            reported
+        };
+        assert_eq!(run(true), [false, false, false, true]);
+        assert_eq!(run(false), [false, false, false, false]);
     }
 
     #[test]
