@@ -158,10 +158,10 @@ pub struct ScheduleConfig {
     /// drives but kept fewer near objects on four (see the README).
     pub rerange_missed: bool,
     /// On a frame that looked only at crops, a tentative track that only a weak detection
-    /// (under the tracker's `high_confidence`) matches follows it instead of being dropped: a
-    /// crop's edge weakens detections the whole frame scores high, and a dropped track waits
-    /// for the next keyframe to start over. On KITTI 0000 starts 47–53 this took near recall
-    /// from 95.5 to 99.0 % of every frame's (see the README).
+    /// (under the tracker's `high_confidence`) matches follows it, once in a row, instead of
+    /// being dropped: a crop's edge weakens detections the whole frame scores high, and a
+    /// dropped track waits for the next keyframe to start over. On KITTI 0000 started 47–53
+    /// this took near recall from 95.5 to 99.0 % of every frame's (see the README).
     pub follow_weak_tentatives: bool,
     /// The depth net runs on its own thread beside the frames ([`crate::stream`]), so that a
     /// pass does not hold up the frames behind it; its map comes in a frame or so later, which

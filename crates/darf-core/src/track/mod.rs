@@ -520,6 +520,8 @@ struct Track {
     last_horizon: Option<Horizon>,
     /// [`TrackInput::articulated`], from its first detection.
     articulated: bool,
+    /// Tentative, it followed a weak detection on its last frame ([`Track::follow`]).
+    followed: bool,
 }
 
 /// An object's picture at its latest measured distance ([`TrackerConfig::align_scale`]).
@@ -614,6 +616,7 @@ impl Track {
             last_box: det.bbox,
             last_horizon: det.horizon,
             articulated: det.articulated,
+            followed: false,
         };
         let filtered = track.kf.bbox();
         track.add_size(det, filtered.height(), filtered.y2);
@@ -824,6 +827,7 @@ impl Track {
     /// Takes a matched detection; returns the distance the box's scale carried when the
     /// detection had none.
     fn hit(&mut self, det: &TrackInput, config: &TrackerConfig, frame: Option<&RgbImage>) -> Option<f32> {
+        self.followed = false;
         self.kf.update(&det.bbox);
         let measured = det.distance_m.filter(|z| z.is_finite() && *z > 0.0);
         // The object's scale since its reference picture, where that aligns on a whole box.
@@ -888,8 +892,10 @@ impl Track {
     }
 
     /// A weak detection's box on a frame that looked only at crops, for a tentative track: a
-    /// crop's edge can weaken a detection that the whole frame would score high.
+    /// crop's edge can weaken a detection that the whole frame would score high. Once in a
+    /// row: an object that stays weak is not the crop's doing.
     fn follow(&mut self, b: &BBox) {
+        self.followed = true;
         self.kf.update(b);
         self.since_update = 0.0;
         self.coasting = false;
@@ -1104,7 +1110,7 @@ impl Tracker {
         }
         let mut followed = vec![false; tracks.len()];
         if in_crops {
-            let tentative_left: Vec<usize> = tentative.iter().copied().filter(|&t| !track_hit[t]).collect();
+            let tentative_left: Vec<usize> = tentative.iter().copied().filter(|&t| !track_hit[t] && !tracks[t].followed).collect();
             for (t, d) in associate(&tentative_left, &low, config.low_match_iou) {
                 if det_track[d].is_none() {
                     tracks[t].follow(&detections[d].bbox);
@@ -1883,11 +1889,10 @@ mod tests {
         // Seen at 0.9, then at 0.45 (a crop's edge weakens it), then at 0.9 twice: on frames
         // that looked only at crops the weak one is no miss, and the track is confirmed on the
         // third strong hit; on whole frames it is dropped there and starts over.
-        let conf = [0.9, 0.45, 0.9, 0.9];
-        let run = |in_crops: bool| {
+        let run = |in_crops: bool, conf: &[f32]| {
             let mut tracker = Tracker::new(TrackerConfig::default());
             let mut reported = Vec::new();
-            for (k, c) in conf.into_iter().enumerate() {
+            for (k, &c) in conf.iter().enumerate() {
                 if in_crops {
                     tracker.next_frame_in_crops();
                 }
@@ -1896,8 +1901,10 @@ mod tests {
             }
             reported
         };
-        assert_eq!(run(true), [false, false, false, true]);
-        assert_eq!(run(false), [false, false, false, false]);
+        assert_eq!(run(true, &[0.9, 0.45, 0.9, 0.9]), [false, false, false, true]);
+        assert_eq!(run(false, &[0.9, 0.45, 0.9, 0.9]), [false, false, false, false]);
+        // Weak twice in a row: the object, not the crop; the track is dropped on the second.
+        assert_eq!(run(true, &[0.9, 0.45, 0.45, 0.9, 0.9, 0.9]), [false, false, false, false, false, true]);
     }
 
     #[test]
