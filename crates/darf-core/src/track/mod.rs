@@ -1111,11 +1111,10 @@ impl Tracker {
         let mut followed = vec![false; tracks.len()];
         if in_crops {
             let tentative_left: Vec<usize> = tentative.iter().copied().filter(|&t| !track_hit[t] && !tracks[t].followed).collect();
-            for (t, d) in associate(&tentative_left, &low, config.low_match_iou) {
-                if det_track[d].is_none() {
-                    tracks[t].follow(&detections[d].bbox);
-                    followed[t] = true;
-                }
+            let low_left: Vec<usize> = low.iter().copied().filter(|&d| det_track[d].is_none()).collect();
+            for (t, d) in associate(&tentative_left, &low_left, config.low_match_iou) {
+                tracks[t].follow(&detections[d].bbox);
+                followed[t] = true;
             }
         }
 
