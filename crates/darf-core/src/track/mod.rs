@@ -893,11 +893,11 @@ impl Track {
 
     /// A weak detection's box on a frame that looked only at crops, for a tentative track: a
     /// crop's edge can weaken a detection that the whole frame would score high. Once in a
-    /// row: an object that stays weak is not the crop's doing.
+    /// row: an object that stays weak is not the crop's doing. It is no match: the track is
+    /// not among the frame's [`Tracker::sightings`].
     fn follow(&mut self, b: &BBox) {
         self.followed = true;
         self.kf.update(b);
-        self.since_update = 0.0;
         self.coasting = false;
     }
 
