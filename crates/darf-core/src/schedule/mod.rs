@@ -31,7 +31,9 @@
 //!   no track explains, nearest first, up to `unexplained_max_share` of the frame; on the frame
 //!   after a full-frame pass, its near detections too weak to start a track (scoring between
 //!   the tracker's `high_confidence` and `new_track_confidence`), which would otherwise wait
-//!   for the next keyframe however near they came. Far, slow
+//!   for the next keyframe however near they came. On crop frames, with
+//!   `sibling_classes_in_crops`, a car, truck or bus track takes a detection of another of the
+//!   three where none of its own class matches. Far, slow
 //!   tracks coast on their prediction until the next keyframe and are reported with
 //!   `predicted: true`. Crops that would cost `max_crop_share` of a full-frame
 //!   pass or more become one.
@@ -66,11 +68,15 @@ use crate::error::{Error, Result};
 use crate::geometry::BBox;
 use crate::output::{DetectPass, FrameResult};
 use crate::roi::{Crop, CropPricing};
-use crate::track::{Cut, TrackSighting, Tracker, TrackerConfig};
+use crate::track::{CropFrame, Cut, TrackSighting, Tracker, TrackerConfig};
 
 /// Cadences are met this much early, ms: frame timestamps jitter (a 10 fps video's steps are
 /// 99.99 or 100.01 ms), and a pass due "every 100 ms" must not skip frames for it.
 const CADENCE_SLACK_MS: f64 = 2.0;
+
+/// The detector's classes of one kind that a crop confuses ([`ScheduleConfig::sibling_classes_in_crops`]):
+/// COCO has no van, and YOLO calls one any of these.
+pub const VEHICLE_CLASSES: [&str; 3] = ["car", "truck", "bus"];
 
 /// How a stream's frames are scheduled.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -163,6 +169,13 @@ pub struct ScheduleConfig {
     /// dropped track waits for the next keyframe to start over. On KITTI 0000 started 47–53
     /// this took near recall from 95.5 to 99.0 % of every frame's (see the README).
     pub follow_weak_tentatives: bool,
+    /// On a frame that looked only at crops, a confirmed track that no detection of its own
+    /// class matches takes one of another class of its kind ([`VEHICLE_CLASSES`]): in a crop
+    /// the detector calls a van a car, a truck or a bus from frame to frame, where the whole
+    /// frame's pass holds one, and the track was missed while a new one started on its box.
+    /// On KITTI 0000 through a 1.33× lens this kept the van ahead behind a nearer cyclist, and
+    /// near recall rose from 97.3 to 99.1 % of every frame's (see the README).
+    pub sibling_classes_in_crops: bool,
     /// The depth net runs on its own thread beside the frames ([`crate::stream`]), so that a
     /// pass does not hold up the frames behind it; its map comes in a frame or so later, which
     /// on KITTI 0000 costs 0.6 points of distance error (see the README).
@@ -189,6 +202,7 @@ impl Default for ScheduleConfig {
             jump_floor: 6.0,
             rerange_missed: false,
             follow_weak_tentatives: true,
+            sibling_classes_in_crops: true,
             depth_async: false,
         }
     }
@@ -624,8 +638,15 @@ impl Scheduler {
         if let Some(since) = self.cadence_s.filter(|_| self.rerange_pass && ran.depth && ran.depth_frame.is_none()) {
             self.tracker.range_only_unranged_since(since);
         }
-        if self.config.follow_weak_tentatives && ran.detect == DetectPass::Roi && self.config.mode == ScheduleMode::Adaptive {
-            self.tracker.next_frame_in_crops();
+        if ran.detect == DetectPass::Roi && self.config.mode == ScheduleMode::Adaptive {
+            let sibling_classes = if self.config.sibling_classes_in_crops {
+                let kind: Vec<usize> =
+                    class_names.iter().enumerate().filter(|(_, n)| VEHICLE_CLASSES.contains(&n.as_str())).map(|(i, _)| i).collect();
+                if kind.len() > 1 { kind } else { Vec::new() }
+            } else {
+                Vec::new()
+            };
+            self.tracker.next_frame_in_crops(CropFrame { follow_weak: self.config.follow_weak_tentatives, sibling_classes });
         }
         self.tracker.track_result_searched(
             result,

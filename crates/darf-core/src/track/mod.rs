@@ -419,6 +419,20 @@ pub struct PredictedTrack {
     pub ttc_s: Option<f32>,
 }
 
+/// What a frame whose detector looked only at crops allows the tracker
+/// ([`Tracker::next_frame_in_crops`]): a crop's edge and its reduced scale change how the
+/// detector sees an object that the whole frame's pass sees steadily.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub(crate) struct CropFrame {
+    /// A tentative track that only a weak detection (under `high_confidence`) matches follows
+    /// it, neither hit nor missed, once in a row.
+    pub follow_weak: bool,
+    /// Class ids of one kind of object (a car, a truck, a bus): a confirmed track that no
+    /// detection of its own class matches takes one of another of them. A crop's detector
+    /// calls a van any of the three from frame to frame.
+    pub sibling_classes: Vec<usize>,
+}
+
 /// A confirmed track that was not looked for this frame: reported from its prediction.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct CoastingTrack {
@@ -982,14 +996,14 @@ pub struct Tracker {
     /// this time ([`Tracker::range_only_unranged_since`]).
     unranged_since: Option<f64>,
     /// The next frame's detector looked only at crops ([`Tracker::next_frame_in_crops`]).
-    in_crops: bool,
+    crop_frame: Option<CropFrame>,
 }
 
 impl Tracker {
     /// A tracker with no tracks. It takes the configuration as given: check it with
     /// [`TrackerConfig::validate`] first.
     pub fn new(config: TrackerConfig) -> Self {
-        Tracker { config, tracks: Vec::new(), next_id: 1, next_key: 1, last_timestamp: None, unranged_since: None, in_crops: false }
+        Tracker { config, tracks: Vec::new(), next_id: 1, next_key: 1, last_timestamp: None, unranged_since: None, crop_frame: None }
     }
 
     /// On the next frame only, a track that a depth map ranged at `since_s` or after keeps
@@ -999,10 +1013,10 @@ impl Tracker {
         self.unranged_since = Some(since_s);
     }
 
-    /// On the next frame only, the detector looked only at crops: a tentative track there that
-    /// only a weak detection matches follows it, neither hit nor missed.
-    pub(crate) fn next_frame_in_crops(&mut self) {
-        self.in_crops = true;
+    /// On the next frame only, the detector looked only at crops, and the tracker makes
+    /// allowances for what a crop does to a detection ([`CropFrame`]).
+    pub(crate) fn next_frame_in_crops(&mut self, crop_frame: CropFrame) {
+        self.crop_frame = Some(crop_frame);
     }
 
     /// Whether a depth map ranged the track `sighting` saw at `since_s` or after.
@@ -1048,7 +1062,7 @@ impl Tracker {
     ) -> (Vec<Option<TrackInfo>>, Vec<CoastingTrack>) {
         let dt = self.step(timestamp_s);
         let unranged_since = self.unranged_since.take();
-        let in_crops = std::mem::take(&mut self.in_crops);
+        let crop_frame = self.crop_frame.take().unwrap_or_default();
         let Tracker { config, tracks, next_id, next_key, .. } = self;
         for track in tracks.iter_mut() {
             track.predict(dt, config);
@@ -1070,7 +1084,8 @@ impl Tracker {
             .collect();
 
         // (track, detection) pairs, each optimal among the given tracks and detections.
-        let associate = |track_ids: &[usize], det_ids: &[usize], min_iou: f32| -> Vec<(usize, usize)> {
+        // `sibling`: only a detection of another class of the track's kind ([`CropFrame`]).
+        let associate_as = |track_ids: &[usize], det_ids: &[usize], min_iou: f32, sibling: bool| -> Vec<(usize, usize)> {
             let pairs = assign::assign(track_ids.len(), det_ids.len(), |r, c| {
                 let (t, d) = (track_ids[r], &detections[det_ids[c]]);
                 let iou = predicted[t].iou(&d.bbox);
@@ -1081,10 +1096,17 @@ impl Tracker {
                     }
                     _ => true,
                 };
-                (tracks[t].class_id == d.class_id && iou >= min_iou && same_distance).then_some(iou)
+                let class_fits = if sibling {
+                    let kind = &crop_frame.sibling_classes;
+                    tracks[t].class_id != d.class_id && kind.contains(&tracks[t].class_id) && kind.contains(&d.class_id)
+                } else {
+                    tracks[t].class_id == d.class_id
+                };
+                (class_fits && iou >= min_iou && same_distance).then_some(iou)
             });
             pairs.into_iter().map(|(r, c)| (track_ids[r], det_ids[c])).collect()
         };
+        let associate = |track_ids: &[usize], det_ids: &[usize], min_iou: f32| associate_as(track_ids, det_ids, min_iou, false);
         // det_track[d]: the track detection d went to.
         let mut det_track: Vec<Option<usize>> = vec![None; detections.len()];
         let mut track_hit = vec![false; tracks.len()];
@@ -1108,8 +1130,25 @@ impl Tracker {
             det_track[d] = Some(t);
             track_hit[t] = true;
         }
+        // ...then, on a crop frame, the confirmed tracks still unmatched against the detections
+        // still free of a sibling class, in the same two steps.
+        if !crop_frame.sibling_classes.is_empty() {
+            let left: Vec<usize> = confirmed.iter().copied().filter(|&t| !track_hit[t]).collect();
+            let high_left: Vec<usize> = high.iter().copied().filter(|&d| det_track[d].is_none()).collect();
+            for (t, d) in associate_as(&left, &high_left, config.match_iou, true) {
+                det_track[d] = Some(t);
+                track_hit[t] = true;
+            }
+            let tracked_left: Vec<usize> =
+                confirmed.iter().copied().filter(|&t| tracks[t].status == Status::Tracked && !track_hit[t]).collect();
+            let low_left: Vec<usize> = low.iter().copied().filter(|&d| det_track[d].is_none()).collect();
+            for (t, d) in associate_as(&tracked_left, &low_left, config.low_match_iou, true) {
+                det_track[d] = Some(t);
+                track_hit[t] = true;
+            }
+        }
         let mut followed = vec![false; tracks.len()];
-        if in_crops {
+        if crop_frame.follow_weak {
             let tentative_left: Vec<usize> = tentative.iter().copied().filter(|&t| !track_hit[t] && !tracks[t].followed).collect();
             let low_left: Vec<usize> = low.iter().copied().filter(|&d| det_track[d].is_none()).collect();
             for (t, d) in associate(&tentative_left, &low_left, config.low_match_iou) {
@@ -1893,7 +1932,7 @@ mod tests {
             let mut reported = Vec::new();
             for (k, &c) in conf.iter().enumerate() {
                 if in_crops {
-                    tracker.next_frame_in_crops();
+                    tracker.next_frame_in_crops(CropFrame { follow_weak: true, sibling_classes: Vec::new() });
                 }
                 let out = tracker.update(k as f64 / FPS, &[car(300.0 + 8.0 * k as f32, 300.0, 60.0, c, None)]);
                 reported.push(out[0].is_some());
@@ -1904,6 +1943,31 @@ mod tests {
         assert_eq!(run(false, &[0.9, 0.45, 0.9, 0.9]), [false, false, false, false]);
         // Weak twice in a row: the object, not the crop; the track is dropped on the second.
         assert_eq!(run(true, &[0.9, 0.45, 0.45, 0.9, 0.9, 0.9]), [false, false, false, false, false, true]);
+    }
+
+    #[test]
+    fn a_sibling_class_in_a_crop_keeps_a_confirmed_track() {
+        // A car track seen five frames, then called a truck (class 7), strongly or weakly: on
+        // a crop frame the track takes it; on a whole frame it is missed, and a person is
+        // never taken.
+        let run = |in_crops: bool, det: TrackInput| {
+            let mut tracker = Tracker::new(TrackerConfig::default());
+            for k in 0..5 {
+                tracker.update(k as f64 / FPS, &[car(300.0 + 4.0 * k as f32, 300.0, 60.0, 0.9, None)]);
+            }
+            if in_crops {
+                tracker.next_frame_in_crops(CropFrame { follow_weak: true, sibling_classes: vec![2, 5, 7] });
+            }
+            let out = tracker.update(0.5, &[det]);
+            let track = tracker.tracks().next().map(|v| (v.track_id, v.class_id, v.misses));
+            (out[0].map(|i| i.track_id), track)
+        };
+        let truck = |conf: f32| TrackInput { class_id: 7, ..car(320.0, 300.0, 60.0, conf, None) };
+        assert_eq!(run(true, truck(0.9)), (Some(1), Some((1, 2, 0))));
+        assert_eq!(run(true, truck(0.3)), (Some(1), Some((1, 2, 0))));
+        assert_eq!(run(false, truck(0.9)), (None, Some((1, 2, 1))));
+        let person = TrackInput { class_id: 0, ..truck(0.9) };
+        assert_eq!(run(true, person), (None, Some((1, 2, 1))));
     }
 
     #[test]
