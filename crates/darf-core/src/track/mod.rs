@@ -1107,45 +1107,37 @@ impl Tracker {
             pairs.into_iter().map(|(r, c)| (track_ids[r], det_ids[c])).collect()
         };
         let associate = |track_ids: &[usize], det_ids: &[usize], min_iou: f32| associate_as(track_ids, det_ids, min_iou, false);
+        // Each pair's detection goes to its track.
+        fn claim(pairs: Vec<(usize, usize)>, det_track: &mut [Option<usize>], track_hit: &mut [bool]) {
+            for (t, d) in pairs {
+                det_track[d] = Some(t);
+                track_hit[t] = true;
+            }
+        }
         // det_track[d]: the track detection d went to.
         let mut det_track: Vec<Option<usize>> = vec![None; detections.len()];
         let mut track_hit = vec![false; tracks.len()];
         let confirmed: Vec<usize> = (0..tracks.len()).filter(|&t| tracks[t].status != Status::Tentative).collect();
         let tentative: Vec<usize> = (0..tracks.len()).filter(|&t| tracks[t].status == Status::Tentative).collect();
         // ByteTrack: high detections against every confirmed track, lost ones included...
-        for (t, d) in associate(&confirmed, &high, config.match_iou) {
-            det_track[d] = Some(t);
-            track_hit[t] = true;
-        }
+        claim(associate(&confirmed, &high, config.match_iou), &mut det_track, &mut track_hit);
         // ...low ones against the tracks seen last frame that are still unmatched...
         let tracked_left: Vec<usize> =
             confirmed.iter().copied().filter(|&t| tracks[t].status == Status::Tracked && !track_hit[t]).collect();
-        for (t, d) in associate(&tracked_left, &low, config.low_match_iou) {
-            det_track[d] = Some(t);
-            track_hit[t] = true;
-        }
+        claim(associate(&tracked_left, &low, config.low_match_iou), &mut det_track, &mut track_hit);
         // ...then tentative tracks against the high detections still free.
         let high_left: Vec<usize> = high.iter().copied().filter(|&d| det_track[d].is_none()).collect();
-        for (t, d) in associate(&tentative, &high_left, config.match_iou) {
-            det_track[d] = Some(t);
-            track_hit[t] = true;
-        }
+        claim(associate(&tentative, &high_left, config.match_iou), &mut det_track, &mut track_hit);
         // ...then, on a crop frame, the confirmed tracks still unmatched against the detections
         // still free of a sibling class, in the same two steps.
         if !crop_frame.sibling_classes.is_empty() {
             let left: Vec<usize> = confirmed.iter().copied().filter(|&t| !track_hit[t]).collect();
             let high_left: Vec<usize> = high.iter().copied().filter(|&d| det_track[d].is_none()).collect();
-            for (t, d) in associate_as(&left, &high_left, config.match_iou, true) {
-                det_track[d] = Some(t);
-                track_hit[t] = true;
-            }
+            claim(associate_as(&left, &high_left, config.match_iou, true), &mut det_track, &mut track_hit);
             let tracked_left: Vec<usize> =
                 confirmed.iter().copied().filter(|&t| tracks[t].status == Status::Tracked && !track_hit[t]).collect();
             let low_left: Vec<usize> = low.iter().copied().filter(|&d| det_track[d].is_none()).collect();
-            for (t, d) in associate_as(&tracked_left, &low_left, config.low_match_iou, true) {
-                det_track[d] = Some(t);
-                track_hit[t] = true;
-            }
+            claim(associate_as(&tracked_left, &low_left, config.low_match_iou, true), &mut det_track, &mut track_hit);
         }
         let mut followed = vec![false; tracks.len()];
         if crop_frame.follow_weak {
